@@ -515,8 +515,9 @@ def _check_overrides(spec: MissionSpec) -> None:
 
 # ------------------------------------------------------------------------------- lookup / io
 def missions_dir() -> Path:
-    """The shipped missions: ``<repository>/missions`` (this package lives in ``<repository>/cgsim``)."""
-    return Path(__file__).resolve().parents[2] / "missions"
+    """The shipped missions, package data in ``cgsim/mission/builtin`` so that a wheel install
+    has them too; ``<repository>/missions`` is a symlink to that folder for people who browse."""
+    return Path(__file__).resolve().parent / "builtin"
 
 
 def list_missions() -> list[str]:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import copy
 
+from pathlib import Path
+
 import pytest
 
 from cgsim.mission.spec import MissionError, list_missions, load_mission, parse_mission, save_mission
@@ -75,6 +77,17 @@ def test_shipped_missions_load_by_name():
         assert spec.name == n and spec.agents
     assert len(load_mission("hall-three-agents").agents) == 3
     assert len(load_mission("apartment-four-agents").agents) == 4
+
+
+def test_shipped_missions_are_package_data_and_the_root_folder_points_there():
+    # a wheel install has no repository root: the missions must live inside the package
+    from cgsim.mission.spec import missions_dir
+    import cgsim
+    pkg = Path(cgsim.__file__).resolve().parent
+    assert missions_dir().resolve().is_relative_to(pkg)
+    root = pkg.parent / "missions"
+    if root.exists():  # a source checkout: missions/ is the same folder
+        assert root.resolve() == missions_dir().resolve()
 
 
 def test_network_links_and_burst_shorthand():
