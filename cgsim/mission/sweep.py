@@ -107,6 +107,20 @@ def run_jobs(jobs: list[Job], workers: int = 1, ray_address: str | None = None, 
     return rows  # type: ignore[return-value]
 
 
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """Fail in seconds on a HOST:PORT where nothing listens (Ray itself retries for minutes)."""
+    if address in ("local", "auto") or "://" in address or ":" not in address:
+        return
+    import socket
+
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except (OSError, ValueError) as exc:
+        raise SweepError(f"--ray {address}: cannot connect to a Ray cluster: {exc}") from None
+
+
 def _run_ray(jobs: list[Job], address: str) -> list[dict]:
     try:
         import ray
@@ -114,9 +128,23 @@ def _run_ray(jobs: list[Job], address: str) -> list[dict]:
         raise SweepError("--ray needs the Ray package, which is not installed: pip install ray "
                          "(or pip install 'cgsim[ray]')") from None
     # "local" starts a Ray instance in this process; anything else is a cluster address ("auto", HOST:PORT).
-    ray.init(address=None if address == "local" else address, ignore_reinit_error=True)
-    remote = ray.remote(_run_job)
-    return list(ray.get([remote.remote(j) for j in jobs]))
+    started_here = not ray.is_initialized()
+    _check_reachable(address)
+    try:
+        if address == "local":
+            ray.init(address="local", include_dashboard=False, ignore_reinit_error=True,
+                     log_to_driver=False)
+        else:
+            ray.init(address=address, ignore_reinit_error=True)
+    except Exception as exc:  # no cluster at that address, bad address: one clear line
+        raise SweepError(f"--ray {address}: cannot connect to a Ray cluster: {exc}") from None
+    try:
+        # one CPU per mission: a mission is single-threaded numba/torch work
+        remote = ray.remote(num_cpus=1)(_run_job)
+        return list(ray.get([remote.remote(j) for j in jobs]))
+    finally:
+        if started_here:
+            ray.shutdown()  # a sweep leaves no Ray processes behind
 
 
 def _fmt(v) -> str:

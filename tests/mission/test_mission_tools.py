@@ -31,11 +31,11 @@ def test_realism_variants_are_the_presets():
             variants(load_mission("tiny"), "realism")
         return
     from cgsim.mission.deterministic import world_configs
-    from cgsim.sim.realism import list_presets
+    from cgsim.sim.realism import knob_preset_names, list_presets
 
     v = variants(load_mission("tiny"), "realism")
-    assert [s.realism for _, s in v] == list_presets()
-    assert world_configs(v[-1][1])[0][0].preset == list_presets()[-1]
+    assert [s.realism for _, s in v] == list_presets() + knob_preset_names()  # presets, then each knob alone
+    assert world_configs(v[-1][1])[0][0].preset == knob_preset_names()[-1]
 
 
 def test_registry_is_extensible():
@@ -51,6 +51,28 @@ def test_ray_missing_is_a_clear_error(tmp_path):
         pytest.skip("ray is installed")
     with pytest.raises(SweepError, match="pip install ray"):
         run_sweep(["tiny"], 1, tmp_path, ray_address="auto")
+
+
+@pytest.mark.slow
+def test_sweep_on_a_local_ray_instance_matches_the_local_run(tmp_path):
+    pytest.importorskip("ray")
+    spec = load_mission("tiny", duration_s=0.8)
+    ray_rows = run_jobs([Job("tiny ray", spec, str(tmp_path / "ray"), report=False)], ray_address="local",
+                        progress=False)
+    local_rows = run_jobs([Job("tiny local", spec, str(tmp_path / "local"), report=False)], progress=False)
+    assert ray_rows[0]["status"] == "ok", ray_rows[0]
+    # the mission is deterministic: a Ray worker reproduces the in-process run exactly
+    for k in ("agents", "keyframes", "global_ate_rmse_m", "bytes_up_total"):
+        assert ray_rows[0][k] == local_rows[0][k], k
+    import ray
+    assert not ray.is_initialized()  # the sweep shut down the instance it started
+
+
+def test_ray_bad_address_is_a_clear_error(tmp_path):
+    pytest.importorskip("ray")
+    with pytest.raises(SweepError, match="cannot connect to a Ray cluster"):
+        run_jobs([Job("x", load_mission("tiny", duration_s=0.5), str(tmp_path / "x"), report=False)],
+                 ray_address="127.0.0.1:1", progress=False)
 
 
 def test_table_writes_csv_and_markdown(tmp_path):
