@@ -38,6 +38,9 @@ from pathlib import Path
 import numpy as np
 
 from cgsim.comms import (
+    MAX_AGENT_ID,
+    MIN_AGENT_ID,
+    SERVER_ID,
     Bye,
     Heartbeat,
     Init,
@@ -135,19 +138,19 @@ def pose_to_wire(T: np.ndarray) -> tuple[float, ...]:
 class CollabClient:
     """One agent's protocol client (module docstring).
 
-    agent_id: this agent's node id (1..30; must equal ``endpoint.node_id``). endpoint: a
-    ReliableEndpoint (see :func:`make_agent_endpoint`). server_id: the server node (0).
+    agent_id: this agent's node id (0..31; must equal ``endpoint.node_id``). endpoint: a
+    ReliableEndpoint (see :func:`make_agent_endpoint`). server_id: the server node (SERVER_ID, 32).
     state_path: JSON file for counters and resumable uploads (None: no restart support).
     heartbeat_interval_s: unreliable Heartbeat period (seconds of the endpoint's clock).
     """
 
-    def __init__(self, agent_id: int, endpoint: ReliableEndpoint, server_id: int = 0, *,
+    def __init__(self, agent_id: int, endpoint: ReliableEndpoint, server_id: int = SERVER_ID, *,
                  state_path: str | Path | None = None, heartbeat_interval_s: float = 1.0,
                  max_queued: int = 10000) -> None:
         if endpoint.node_id != agent_id:
             raise ValueError(f"agent_id {agent_id} does not match endpoint.node_id {endpoint.node_id}")
-        if not 1 <= agent_id <= 30:
-            raise ValueError(f"agent_id: expected 1..30, got {agent_id}")
+        if not MIN_AGENT_ID <= agent_id <= MAX_AGENT_ID:
+            raise ValueError(f"agent_id: expected {MIN_AGENT_ID}..{MAX_AGENT_ID}, got {agent_id}")
         self.agent_id = agent_id
         self.endpoint = endpoint
         self.server_id = server_id
@@ -165,6 +168,7 @@ class CollabClient:
         self._upload_msgs: dict[int, Submap] = {}
         self.upload_retries = 0
         self.encodings_sent = 0
+        self.poses_sent = 0  # PoseUpdates handed to the endpoint (unreliable: the link may lose some)
         self.dropped_queued = 0
         self.state.check(*_counters(endpoint))
 
@@ -194,6 +198,7 @@ class CollabClient:
         msg = PoseUpdate(int(submap_id), int(keyframe_id), float(timestamp), pose_to_wire(T_submap_cam))
         if self.registered:
             self.endpoint.send(msg, self.server_id)
+            self.poses_sent += 1
         else:
             self._queue(msg)
 
@@ -238,6 +243,11 @@ class CollabClient:
     def queued(self) -> int:
         return len(self._outbox)
 
+    @property
+    def idle(self) -> bool:
+        """Registered, nothing queued and no reliable transfer (encoding, submap, Bye) pending."""
+        return self.registered and not self._outbox and self.endpoint.pending_transfers == 0
+
     # -- the loop --------------------------------------------------------------------------------
     def step(self) -> list[KeyframeEncoding]:
         """Poll the endpoint, send what is due; returns remote encodings that are new."""
@@ -251,6 +261,9 @@ class CollabClient:
                 if m.agent_id != self.agent_id and key not in self.remote:
                     self.remote[key] = m
                     new.append(m)
+                # The server relays encodings only to agents it has registered: our Init
+                # arrived even if its Ack is still lost (at 50 % loss that can take seconds).
+                self.registered = self.registered or self._init_mid is not None
         if self._init_mid is not None and not self.registered:
             st = ep.transfer_status(self._init_mid, self.server_id)
             if st is not None and st.state == "done":
@@ -268,6 +281,8 @@ class CollabClient:
                 self._outbox.popleft()
                 if isinstance(msg, KeyframeEncoding):
                     self.encodings_sent += 1
+                elif isinstance(msg, PoseUpdate):
+                    self.poses_sent += 1
         for sid, mid in list(self.uploads.items()):
             st = ep.transfer_status(mid, self.server_id)
             if st is not None and st.state == "failed" and sid in self._upload_msgs:

@@ -87,7 +87,7 @@ def codec_benchmarks(rng):
     for name, msg in samples.items():
         tid, payload = encode_message(msg)
         frags = split_payload(payload)
-        dgrams = [codec.seal(PacketHeader(1, 0, tid, 1, i, 9, i, len(frags)), f) for i, f in enumerate(frags)]
+        dgrams = [codec.seal(PacketHeader(1, SERVER_ID, tid, 1, i, 9, i, len(frags)), f) for i, f in enumerate(frags)]
 
         def receive():
             r = Reassembler(type_limit=max_message_size)
@@ -129,7 +129,7 @@ def transfer_once(size, loss, seed, link_kw, rcfg):
     return {"ok": ok, "sim_s": st.finished - st.started, "wall_s": wall,
             "goodput_mbps": 8 * size / 1e6 / (st.finished - st.started),
             "datagrams_per_fragment": agent.stats.datagrams_sent / st.fragment_count,
-            "link_loss_measured": net.link(1, 0).stats.packets_dropped / max(1, net.link(1, 0).stats.packets_sent)}
+            "link_loss_measured": net.link(1, SERVER_ID).stats.packets_dropped / max(1, net.link(1, SERVER_ID).stats.packets_sent)}
 
 
 def transfer_benchmarks(size, losses, seeds, link_kw, rcfg):

@@ -1,10 +1,11 @@
 """Server throughput: N simulated agents each sending encodings at a fixed rate over SimulatedNetwork.
 
-    .venv/bin/python benchmarks/server.py                       # 2, 8, 30 agents, table
-    .venv/bin/python benchmarks/server.py --agents 30 --rate 2.28 --json out.json
+    .venv/bin/python benchmarks/server.py                       # 2, 8, 32 agents, table
+    .venv/bin/python benchmarks/server.py --agents 32 --json benchmarks/results/server.json
 
-32 agents cannot exist in one mission (node ids 1..30, docs/protocol.md); 30 agents at 2.28
-encodings/s relay the same 1984 encodings/s that 32 agents at 2/s would (32 * 2 * 31).
+Agents are node ids 0..31 (the header's 5-bit sender field; the server is destination 32,
+docs/protocol.md), so 32 agents fit in one mission. 32 agents at 2 encodings/s make the server
+relay 32 * 2 * 31 = 1984 encodings/s.
 
 Per configuration: messages/s the server handled (received + relayed), the server's CPU seconds
 per simulated second (only CollabServer.step is timed; the simulated agents run in the same
@@ -48,13 +49,13 @@ def run_once(n_agents: int, rate_hz: float, dim: int, seconds: float, dt: float,
     K = CameraIntrinsics(640, 480, 500.0, 500.0, 319.5, 239.5)
     rng = np.random.default_rng(seed)
     clients = {}
-    for aid in range(1, n_agents + 1):
+    for aid in range(n_agents):
         c = CollabClient(aid, make_agent_endpoint(aid, net.endpoint(aid), KEY, clock))
         c.start(f"agent_{aid}", K)
         clients[aid] = c
     period = 1.0 / rate_hz
     # stagger the agents so that their encodings do not all fall on the same step
-    next_send = {aid: 0.2 + period * (aid - 1) / n_agents for aid in clients}
+    next_send = {aid: 0.2 + period * aid / n_agents for aid in clients}
     kf = {aid: 0 for aid in clients}
     received = {aid: 0 for aid in clients}
     cpu = 0.0
@@ -98,8 +99,8 @@ def run_once(n_agents: int, rate_hz: float, dim: int, seconds: float, dt: float,
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--agents", type=int, nargs="+", default=[2, 8, 30],
-                   help="agent counts (the protocol caps a mission at 30: 5-bit sender id, 31 reserved)")
+    p.add_argument("--agents", type=int, nargs="+", default=[2, 8, 32],
+                   help="agent counts (at most 32: the 5-bit sender id)")
     p.add_argument("--rate", type=float, default=2.0, help="encodings per second per agent")
     p.add_argument("--dim", type=int, default=512, help="descriptor size (512 float16 = 1040 B, 1024 = 2064 B)")
     p.add_argument("--seconds", type=float, default=10.0, help="simulated seconds of sending")

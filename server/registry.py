@@ -1,6 +1,6 @@
 """The agents the server knows: who sent an Init, with which camera, and whether they are alive.
 
-Agents are keyed by their node id (1..30, the header's authenticated sender). Each agent may
+Agents are keyed by their node id (0..31, the header's authenticated sender). Each agent may
 have its own camera (heterogeneous intrinsics, the paper's reason for the Init message).
 Liveness comes from the endpoint's ``last_heard`` (any authenticated datagram counts, acks and
 heartbeats included): an agent silent for ``liveness_timeout_s`` is ``silent`` and receives no

@@ -43,6 +43,7 @@ from cgsim.comms import (
     Init,
     KeyframeEncoding,
     PoseUpdate,
+    SERVER_ID,
     QueueFullError,
     Received,
     ReliableConfig,
@@ -144,7 +145,7 @@ class ServerStats:
 
 def make_endpoint(channel, key: bytes, clock, *, state_dir: str | Path | None = None,
                   config: ServerConfig | None = None) -> ReliableEndpoint:
-    """The server's ReliableEndpoint (node 0) over ``channel``.
+    """The server's ReliableEndpoint (node SERVER_ID = 32) over ``channel``.
 
     With ``state_dir``: Submap uploads in progress are spooled to ``state_dir/partials`` and
     restored (so a restarted server resumes them), and the sequence / message-id counters
@@ -168,7 +169,7 @@ def make_endpoint(channel, key: bytes, clock, *, state_dir: str | Path | None = 
 
         reassembler = Reassembler(type_limit=max_message_size, max_fragment_payload=MAX_PAYLOAD,
                                   timeout_s=cfg.partial_timeout_s)
-    return ReliableEndpoint(0, channel, key, clock, config=cfg.reliable, reassembler=reassembler,
+    return ReliableEndpoint(SERVER_ID, channel, key, clock, config=cfg.reliable, reassembler=reassembler,
                             initial_sequence=init_seq, initial_message_id=init_mid)
 
 
@@ -313,7 +314,7 @@ def _encoding_wire_bytes(msg: KeyframeEncoding) -> int:
 class CollabServer:
     """The server core (module docstring).
 
-    config: ServerConfig. endpoint: a ReliableEndpoint with node id 0 (see :func:`make_endpoint`);
+    config: ServerConfig. endpoint: a ReliableEndpoint with node id SERVER_ID (see :func:`make_endpoint`);
     its channel is wrapped in a GuardedChannel. merge_stage: a callable taking a
     server.submap.Submap (e.g. :class:`GlobalMapStage`), or None to only collect.
     state_dir: where state is persisted and, if present, restored from (server.store).
@@ -321,8 +322,8 @@ class CollabServer:
 
     def __init__(self, config: ServerConfig, endpoint: ReliableEndpoint, merge_stage: Callable | None = None,
                  state_dir: str | Path | None = None) -> None:
-        if endpoint.node_id != 0:
-            raise ValueError(f"endpoint: the server must be node 0, got {endpoint.node_id}")
+        if endpoint.node_id != SERVER_ID:
+            raise ValueError(f"endpoint: the server must be node {SERVER_ID}, got {endpoint.node_id}")
         self.config = config
         self.endpoint = endpoint
         self.clock = endpoint.clock
@@ -335,6 +336,7 @@ class CollabServer:
         self.cache = EncodingCache()
         self.stats = ServerStats()
         self.poses: dict[tuple[int, int], tuple[int, float, tuple]] = {}
+        self.pose_updates_by_agent: Counter = Counter()  # PoseUpdates handled, per agent id
         self.triggers: list[AlignmentTrigger] = []
         self._pre_init: dict[int, list[Received]] = {}
         self._merge = _MergeRunner(merge_stage, config.merge_in_background, self.stats)
@@ -519,6 +521,7 @@ class CollabServer:
                 self._enc_log.append(now, e.message)
         elif isinstance(m, PoseUpdate):
             self.stats.pose_updates += 1
+            self.pose_updates_by_agent[r.src] += 1
             if len(self.poses) < 1_000_000 or (r.src, m.keyframe_id) in self.poses:
                 self.poses[(r.src, m.keyframe_id)] = (m.submap_id, m.timestamp, m.T_submap_cam)
         elif isinstance(m, Submap):

@@ -47,6 +47,51 @@ def _waiter(channel):
     return wait
 
 
+def load_align_config(path: str | Path):
+    """server.align_config.AlignConfig from a JSON or YAML file of overrides (missing fields keep
+    their defaults; nested sections are mappings). Raises ValueError naming the file and field."""
+    import dataclasses
+    import json
+
+    from .align_config import AlignConfig
+
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ValueError(f"align config {p}: cannot read it ({exc.strerror or exc})") from None
+    try:
+        d = json.loads(text)
+    except ValueError:
+        import yaml
+
+        try:
+            d = yaml.safe_load(text)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"align config {p}: neither JSON nor YAML ({exc})") from None
+    d = d or {}
+
+    def build(cls, values, prefix):
+        if not isinstance(values, dict):
+            raise ValueError(f"align config {p}: {prefix or 'top level'}: expected a mapping, got {values!r}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        kw = {}
+        for k, v in values.items():
+            if k not in fields:
+                raise ValueError(f"align config {p}: unknown field {prefix}{k} (known: {', '.join(sorted(fields))})")
+            f = fields[k]
+            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+            if dataclasses.is_dataclass(default) and isinstance(v, dict):
+                v = build(type(default), v, f"{prefix}{k}.")
+            kw[k] = v
+        try:
+            return cls(**kw)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"align config {p}: {prefix or cls.__name__}: {exc}") from None
+
+    return build(AlignConfig, d, "")
+
+
 def serve(args: argparse.Namespace) -> int:
     """Run the server described by parsed arguments (see cgsim.cli.server_cmd.add_arguments)."""
     from cgsim.cli.server_cmd import load_key_file
@@ -60,11 +105,27 @@ def serve(args: argparse.Namespace) -> int:
     state = Path(args.state_dir)
     config = ServerConfig(liveness_timeout_s=args.liveness_timeout)
     stage = None
+    align = None
+    if getattr(args, "align_config", None):
+        align = load_align_config(args.align_config)
     if args.merge == "globalmap":
-        stage = GlobalMapStage(args.out or state / "global")
+        gm = None
+        if align is not None:
+            from .merge import GlobalMap
+
+            gm = GlobalMap(align)
+        stage = GlobalMapStage(args.out or state / "global", gm)
     udp = UdpEndpoint(bind=(args.host, args.port))
     clock = time.monotonic
-    endpoint = make_endpoint(udp, key, clock, state_dir=state, config=config)
+    channel = udp
+    if getattr(args, "impair", None):
+        from cgsim.comms import SERVER_ID
+        from cgsim.comms.impair import ImpairedChannel, load_impairments
+
+        seed, links = load_impairments(args.impair)
+        channel = ImpairedChannel(udp, SERVER_ID, links, seed=seed, clock=clock)
+        log.info("impairing the downlinks of agents %s (seed %d)", sorted(links), seed)
+    endpoint = make_endpoint(channel, key, clock, state_dir=state, config=config)
     srv = CollabServer(config, endpoint, merge_stage=stage, state_dir=state)
     host, port = udp.address
     stop = {"flag": False}
@@ -77,11 +138,16 @@ def serve(args: argparse.Namespace) -> int:
     log.info("state in %s, merge stage: %s", state, args.merge)
     try:
         wait = _waiter(endpoint.channel)
+        held = getattr(channel, "next_release", None)
         while not stop["flag"]:
             n = srv.step()
             if n == 0:
                 # Short waits while transfers are in flight (retransmission timers), longer when idle.
-                wait(0.002 if endpoint.pending_transfers else 0.02)
+                timeout = 0.002 if endpoint.pending_transfers else 0.02
+                due = held() if held is not None else None
+                if due is not None:
+                    timeout = min(timeout, max(0.0, due - clock()))  # an impaired datagram is due
+                wait(timeout)
     finally:
         srv.close()
         udp.close()
@@ -98,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return serve(args)
-    except (KeyFileError, OSError) as exc:
+    except (KeyFileError, OSError, ValueError) as exc:
         print(f"cgsim server: error: {exc}", file=sys.stderr)
         return 2
 

@@ -27,7 +27,7 @@ import zlib
 from pathlib import Path
 from typing import Iterator
 
-from cgsim.comms import MAX_PAYLOAD, KeyframeEncoding, PacketHeader, Reassembler, Submap
+from cgsim.comms import MAX_PAYLOAD, SERVER_ID, KeyframeEncoding, PacketHeader, Reassembler, Submap
 from cgsim.comms.codec import FLAG_RELIABLE
 from cgsim.comms.errors import ProtocolError
 
@@ -350,7 +350,7 @@ class SpoolingReassembler(Reassembler):
             for f in self._open.pop(key):
                 f.close()
 
-    def restore(self, now: float, dst: int = 0) -> int:
+    def restore(self, now: float, dst: int = SERVER_ID) -> int:
         """Re-add every spooled fragment; returns the number of fragments restored."""
         n = 0
         for idx_path in sorted(self.spool_dir.glob("s*_m*.idx")):

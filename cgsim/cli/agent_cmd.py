@@ -12,7 +12,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", required=True, metavar="HOST:PORT", help="the server's UDP address")
     p.add_argument("--key-file", required=True, help="mission key: hex text or raw bytes, >= 16 bytes")
     p.add_argument("--dataset", required=True, help="a TUM-format folder (cgsim's agent_<i>/)")
-    p.add_argument("--agent-id", type=int, default=1, help="node id 1..30 (default 1)")
+    p.add_argument("--agent-id", type=int, default=1, help="node id 0..31 (default 1)")
     p.add_argument("--out", default=None, help="output folder (map.ply, collab.json, client_state.json)")
     p.add_argument("--config", help="YAML file overriding SLAM parameters (see docs/slam.md)")
     p.add_argument("--depth-model", default="simulated")
@@ -42,17 +42,17 @@ def run(args: argparse.Namespace) -> int:
     host, port = _parse_connect(args.connect)
     if not Path(args.dataset).is_dir():
         raise CliError(f"--dataset: not a folder: {args.dataset}")
-    if not 1 <= args.agent_id <= 30:
-        raise CliError(f"--agent-id: expected 1..30, got {args.agent_id}")
+    if not 0 <= args.agent_id <= 31:
+        raise CliError(f"--agent-id: expected 0..31, got {args.agent_id}")
     key = load_key_file(args.key_file)
 
     from agents.collab_client import CollabClient, make_agent_endpoint, run_collab_agent
     from agents.config import SlamConfig
-    from cgsim.comms import UdpEndpoint
+    from cgsim.comms import SERVER_ID, UdpEndpoint
 
     out = Path(args.out) if args.out else None
     state = None if out is None else out / "client_state.json"
-    udp = UdpEndpoint(peers={0: (host, port)})
+    udp = UdpEndpoint(peers={SERVER_ID: (host, port)})
     try:
         ep = make_agent_endpoint(args.agent_id, udp, key, time.monotonic, state_path=state)
         client = CollabClient(args.agent_id, ep, state_path=state)

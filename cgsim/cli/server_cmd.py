@@ -52,6 +52,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--liveness-timeout", type=float, default=10.0, help="seconds before a silent agent is "
                                                                         "considered gone")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    p.add_argument("--align-config", default=None, metavar="FILE",
+                   help="JSON or YAML mapping of server.align_config.AlignConfig overrides (nested sections "
+                        "as mappings), e.g. a mission's `align:` block")
+    p.add_argument("--impair", default=None, metavar="FILE",
+                   help="JSON network impairments applied to what the server sends, per agent node id "
+                        "(cgsim.comms.impair; distributed missions write it)")
 
 
 def run(args: argparse.Namespace) -> int:

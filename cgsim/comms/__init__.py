@@ -66,6 +66,7 @@ from cgsim.comms.messages import (
     message_class,
     registered_types,
 )
+from cgsim.comms.impair import ImpairedChannel
 from cgsim.comms.reliable import EndpointStats, Received, ReliableConfig, ReliableEndpoint, TransferStatus
 from cgsim.comms.simlink import LinkConfig, SimEndpoint, SimulatedLink, SimulatedNetwork
 from cgsim.comms.udp import UdpEndpoint

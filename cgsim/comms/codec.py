@@ -3,6 +3,8 @@
 One datagram on the wire (byte offsets; docs/protocol.md has the full description)::
 
     0   u16  word      sender(5 bits) | destination(6 bits) | type(5 bits)   -- the paper's word
+                       (destination 32 = server: sender is the agent 0..31; destination 0..31
+                       or 63 = broadcast: from the server, sender field 0)
     2   u16  size      payload bytes in *this* datagram                      -- the paper's size
     4   u8   version   PROTOCOL_VERSION
     5   u8   flags     bit 0: RELIABLE (receiver acks); other bits must be 0
@@ -38,13 +40,17 @@ from cgsim.comms.errors import (
     UnsupportedVersionError,
 )
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2  # 2: node ids 0..31 agents, 32 server (docs/protocol.md)
 
-# Node id space. Senders have 5 bits (0..31), destinations 6 bits (0..63), as in the paper.
-SERVER_ID = 0
-MIN_AGENT_ID = 1
-MAX_AGENT_ID = 30
-RESERVED_SENDER_ID = 31  # kept free for a future "unassigned / joining" sender
+# Node id space (docs/protocol.md "Node ids"). The paper's word has a 5-bit sender and a 6-bit
+# destination field. All 32 sender values are agents; the server and broadcast live in the
+# destination's upper half, which only a destination can name. The topology is a star (agents
+# talk only to the server), so the destination alone says which way a datagram goes:
+#   destination SERVER_ID          -> from the agent in the sender field;
+#   destination 0..31 or BROADCAST -> from the server, and the sender field must be 0.
+MIN_AGENT_ID = 0
+MAX_AGENT_ID = 31
+SERVER_ID = 32  # destination only on the wire; a node id everywhere else
 BROADCAST_ID = 63  # destination only
 
 FLAG_RELIABLE = 0x01
@@ -83,8 +89,15 @@ class PacketHeader:
 
     def __post_init__(self) -> None:
         # Checked on construction so the sender can never emit a header the receiver rejects.
-        _check_range("sender", self.sender, 0, RESERVED_SENDER_ID)
+        _check_range("sender", self.sender, 0, SERVER_ID)
         _check_range("dst", self.dst, 0, BROADCAST_ID)
+        if self.sender == SERVER_ID:
+            if not (self.dst <= MAX_AGENT_ID or self.dst == BROADCAST_ID):
+                raise MalformedError(f"dst: the server sends to agents 0..{MAX_AGENT_ID} or broadcast "
+                                     f"{BROADCAST_ID}, got {self.dst}", field="dst")
+        elif self.dst != SERVER_ID:
+            raise MalformedError(f"dst: agent {self.sender} may only send to the server ({SERVER_ID}), "
+                                 f"got {self.dst}", field="dst")
         _check_range("msg_type", self.msg_type, 1, 31)
         if self.flags & ~KNOWN_FLAGS or not 0 <= self.flags <= 0xFF:
             raise MalformedError(f"flags: unknown bits in {self.flags:#04x}", field="flags")
@@ -98,8 +111,9 @@ class PacketHeader:
         return bool(self.flags & FLAG_RELIABLE)
 
     def word(self) -> int:
-        """The paper's first 16-bit word: sender | destination | type."""
-        return (self.sender << 11) | (self.dst << 5) | self.msg_type
+        """The paper's first 16-bit word: sender | destination | type (server as sender: field 0)."""
+        field = 0 if self.sender == SERVER_ID else self.sender
+        return (field << 11) | (self.dst << 5) | self.msg_type
 
 
 def _check_range(field: str, value: int, lo: int, hi: int) -> None:
@@ -189,7 +203,15 @@ class PacketCodec:
         if frag_cnt == 0 or frag_idx >= frag_cnt:
             raise MalformedError(f"fragment_index: {frag_idx} not below fragment_count {frag_cnt}",
                                  field="fragment_index")
-        header = _trusted_header(word >> 11, (word >> 5) & 0x3F, msg_type, flags, seq, msg_id, frag_idx, frag_cnt)
+        sender, dst = word >> 11, (word >> 5) & 0x3F
+        if dst != SERVER_ID:
+            if not (dst <= MAX_AGENT_ID or dst == BROADCAST_ID):
+                raise MalformedError(f"dst: {dst} is a reserved destination", field="dst")
+            if sender != 0:
+                raise MalformedError(f"sender: a datagram to {dst} comes from the server and must carry "
+                                     f"sender field 0, got {sender}", field="sender")
+            sender = SERVER_ID
+        header = _trusted_header(sender, dst, msg_type, flags, seq, msg_id, frag_idx, frag_cnt)
         return Packet(header, body[HEADER_SIZE:])
 
 

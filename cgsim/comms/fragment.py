@@ -158,7 +158,10 @@ class Reassembler:
                 raise FragmentError(f"fragment_count: {count} fragments exceed the {limit}-byte limit for "
                                     f"type {header.msg_type}", field="fragment_count")
             if count == 1:  # fast path: single-datagram messages need no state
-                self._remember_done(key, header.msg_type, 1, now)
+                if header.reliable:
+                    # Only a reliable message is ever retransmitted (and so could be redelivered);
+                    # pose updates and heartbeats would just flush the bounded record.
+                    self._remember_done(key, header.msg_type, 1, now)
                 self.stats.fragments_accepted += 1
                 self.stats.messages_completed += 1
                 return payload

@@ -3,9 +3,12 @@
 :class:`ReliableEndpoint` turns messages into authenticated datagrams over any Channel and
 back. Messages whose class says ``RELIABLE`` (or ``send(..., reliable=True)``) become
 *transfers*: the receiver acks them with fragment bitmaps, the sender retransmits what is
-missing after an adaptive retransmission timeout (RFC 6298 estimator, Karn's rule, exponential
-backoff per fragment), and keeps at most ``window`` fragments in flight per transfer. Lost acks
-cost nothing extra because every ack carries the whole picture (cumulative index + bitmap).
+missing (RACK, and a retransmission timeout per peer: RFC 6298 estimator, Karn's rule, backoff
+kept until a valid sample), and keeps at most ``window`` fragments in flight per transfer and
+``max_multifragment_per_peer`` multi-fragment transfers per peer. Lost acks cost nothing extra
+because every ack carries the whole picture (cumulative index + bitmap). A transfer is done
+only when the receiver reports the message *complete*; fragments a newer ack no longer shows
+(the receiver dropped them) are sent again (docs/protocol.md, "When a transfer is done").
 
 Resumption: a sender that lost its state (reconnect, restart) sends the same message under the
 same message id with ``resume=True``; it first asks the receiver (TransferQuery) which fragments
@@ -20,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -31,6 +34,7 @@ from cgsim.comms.codec import (
     FLAG_RELIABLE,
     MAX_AGENT_ID,
     MAX_PAYLOAD,
+    SERVER_ID,
     Packet,
     PacketCodec,
     PacketHeader,
@@ -53,7 +57,10 @@ from cgsim.comms.messages import (
     decode_message,
     encode_message,
     max_message_size,
+    registered_types,
 )
+
+_TYPE_NAMES = {tid: cls.__name__ for tid, cls in registered_types().items()}
 
 # Fragments beyond the acked prefix a sender may run ahead: what one Ack bitmap can describe
 # (its base is rounded down to a multiple of 8, hence the 8 spare bits).
@@ -75,8 +82,12 @@ class ReliableConfig:
     """Ceiling of the timeout, after backoff."""
     backoff: float = 2.0
     """Timeout multiplier per retransmission of the same fragment."""
-    max_backoff_steps: int = 4
-    """Backoff stops growing after this many timeouts in a row (16 x the timeout)."""
+    max_backoff_steps: int = 2
+    """Backoff stops growing after this many timeouts in a row (4 x the timeout). Random loss is
+    not an outage: at 50 % loss each way a probe and its ack both survive only 1 time in 4, so
+    four failed probes in a row are common (32 %), and a 16x cap then left a finished upload
+    waiting up to 4 s per probe. After the first timeout only two fragments are probed, so a
+    dead peer still costs at most two datagrams per 4 x RTO (and fails after stall_timeout_s)."""
     stall_timeout_s: float = 120.0
     """A transfer with no newly acknowledged fragment for this long fails (a lost peer)."""
     transfer_timeout_s: float = 3600.0
@@ -91,12 +102,18 @@ class ReliableConfig:
     """Width of the per-sender anti-replay window, datagrams."""
     max_transfers: int = 256
     """Reliable transfers in progress per endpoint; more raise QueueFullError."""
+    max_multifragment_per_peer: int = 8
+    """Multi-fragment transfers a peer is sent at once; later ones wait (state stays "sending",
+    nothing on the wire). Each costs the receiver a partial-message slot, and a Reassembler
+    keeps 16 per sender (more evict the least recently updated): staying below that means an
+    honest sender never makes the receiver drop fragments it has already acked."""
 
     def __post_init__(self) -> None:
         positive = {"window": self.window, "initial_rto_s": self.initial_rto_s, "min_rto_s": self.min_rto_s,
                     "max_rto_s": self.max_rto_s, "stall_timeout_s": self.stall_timeout_s,
                     "transfer_timeout_s": self.transfer_timeout_s, "rate_limit_bps": self.rate_limit_bps,
-                    "replay_window": self.replay_window, "max_transfers": self.max_transfers}
+                    "replay_window": self.replay_window, "max_transfers": self.max_transfers,
+                    "max_multifragment_per_peer": self.max_multifragment_per_peer}
         for name, v in positive.items():
             if not v > 0:
                 raise ConfigError(f"expected > 0, got {v!r}", field=name)
@@ -159,6 +176,12 @@ class EndpointStats:
     queries_sent: int = 0
     transfers_completed: int = 0
     transfers_failed: int = 0
+    fragments_reneged: int = 0
+    """Fragments acked by a receiver and later reported missing (then sent again)."""
+    completion_probes: int = 0
+    """TransferQuery probes of a transfer whose fragments are all acked but not its completion."""
+    bytes_sent_by_type: dict = field(default_factory=dict)
+    """Datagram bytes sent (headers included, retransmissions included) per message type name."""
 
     @property
     def rejected(self) -> int:
@@ -166,12 +189,61 @@ class EndpointStats:
                 + self.rejected_fragment + self.misdirected)
 
 
+class RttEstimator:
+    """RFC 6298 round-trip estimator of the path to one peer (mutable runtime state).
+
+    Samples come only from fragments sent once (Karn's rule, applied by the caller). The
+    first sample r sets SRTT = r, RTTVAR = r / 2; later ones RTTVAR = 3/4 RTTVAR + 1/4 |SRTT - r|,
+    SRTT = 7/8 SRTT + 1/8 r; RTO = SRTT + 4 RTTVAR clamped to [min_rto, max_rto] (the clock
+    granularity term G is folded into the floor). Seconds.
+    """
+
+    __slots__ = ("srtt", "rttvar", "rto", "min_rtt", "samples", "min_rto", "max_rto", "backoff", "max_backoff",
+                 "_next_backoff")
+
+    def __init__(self, initial_rto: float, min_rto: float, max_rto: float, max_backoff: float = 4.0) -> None:
+        self.srtt: float | None = None
+        self.rttvar = 0.0
+        self.rto = float(initial_rto)
+        self.min_rtt = math.inf
+        self.samples = 0
+        self.min_rto, self.max_rto = float(min_rto), float(max_rto)
+        self.backoff = 1.0  # RFC 6298 (5.5): doubled per timeout, kept until a valid sample (5.7)
+        self.max_backoff = float(max_backoff)
+        self._next_backoff = -math.inf
+
+    @property
+    def effective_rto(self) -> float:
+        """The timeout in force: RTO times the backoff, clamped to max_rto. Seconds."""
+        return min(self.max_rto, self.rto * self.backoff)
+
+    def timed_out(self, now: float) -> None:
+        """A retransmission timeout fired on this path: double the backoff (at most once per
+        effective RTO, however many transfers share the path), up to ``max_backoff``."""
+        if now >= self._next_backoff:
+            self.backoff = min(self.max_backoff, 2.0 * self.backoff)
+            self._next_backoff = now + self.effective_rto
+
+    def sample(self, r: float) -> None:
+        self.backoff = 1.0
+        self._next_backoff = -math.inf
+        self.samples += 1
+        self.min_rtt = min(self.min_rtt, r)
+        if self.srtt is None:
+            self.srtt, self.rttvar = r, r / 2.0
+        else:
+            self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - r)
+            self.srtt = 0.875 * self.srtt + 0.125 * r
+        self.rto = min(self.max_rto, max(self.min_rto, self.srtt + 4.0 * self.rttvar))
+
+
 class _Transfer:
     """Sender-side state of one reliable message (mutable runtime state)."""
 
     __slots__ = ("message_id", "dst", "msg_type", "frags", "count", "acked", "n_acked", "cum_acked",
                  "next_new", "inflight", "state", "started", "finished", "sent", "query_tries",
-                 "query_due", "reason", "rack_time", "backoff_level", "probe_after", "last_progress")
+                 "query_due", "reason", "rack_time", "backoff_level", "probe_after", "last_progress", "last_ack_seq",
+                 "reneged")
 
     def __init__(self, message_id: int, dst: int, msg_type: int, frags: list[bytes], now: float, resume: bool):
         self.message_id, self.dst, self.msg_type = message_id, dst, msg_type
@@ -181,7 +253,7 @@ class _Transfer:
         self.n_acked = 0
         self.cum_acked = 0
         self.next_new = 0
-        self.inflight: dict[int, list] = {}  # index -> [last_sent_time, transmissions]
+        self.inflight: dict[int, list] = {}  # index -> [last_sent_time, transmissions, first_sent_time]
         self.state = "querying" if resume else "sending"
         self.started = now
         self.finished: float | None = None
@@ -193,6 +265,8 @@ class _Transfer:
         self.backoff_level = 0  # timeouts in a row without any progress
         self.probe_after = -math.inf  # no timeout retransmission before this time
         self.last_progress = now
+        self.last_ack_seq = -1  # header sequence of the newest Ack applied (the receiver's latest state)
+        self.reneged = 0  # fragments the receiver acked and later dropped (evicted, expired, restarted)
 
     def status(self) -> TransferStatus:
         return TransferStatus(self.message_id, self.dst, self.msg_type, self.count, self.n_acked, self.sent,
@@ -202,7 +276,7 @@ class _Transfer:
 class ReliableEndpoint:
     """One node's message endpoint over a Channel.
 
-    node_id: this node (SERVER_ID = 0 or an agent id 1..30). key: the mission key.
+    node_id: this node (SERVER_ID = 32, or an agent id 0..31). key: the mission key.
     clock: seconds; read once per poll() and send(). reassembler: receive-side limits
     (default: per-type size limits from the message registry).
     initial_sequence / initial_message_id: where this node's counters start. A node that
@@ -213,8 +287,8 @@ class ReliableEndpoint:
     def __init__(self, node_id: int, channel: Channel, key: bytes, clock: Clock, *,
                  config: ReliableConfig | None = None, reassembler: Reassembler | None = None,
                  initial_sequence: int = 0, initial_message_id: int = 0) -> None:
-        if not 0 <= node_id <= MAX_AGENT_ID:
-            raise ValueError(f"node_id: expected 0 (server) or 1..{MAX_AGENT_ID}, got {node_id}")
+        if not (0 <= node_id <= MAX_AGENT_ID or node_id == SERVER_ID):
+            raise ValueError(f"node_id: expected {SERVER_ID} (server) or an agent 0..{MAX_AGENT_ID}, got {node_id}")
         self.node_id = node_id
         self.channel = channel
         self.clock = clock
@@ -228,10 +302,7 @@ class ReliableEndpoint:
         self._windows: dict[int, ReplayWindow] = {}
         self._transfers: OrderedDict[tuple[int, int], _Transfer] = OrderedDict()
         self._finished: OrderedDict[tuple[int, int], TransferStatus] = OrderedDict()
-        self._srtt: float | None = None
-        self._min_rtt = math.inf
-        self._rttvar = 0.0
-        self._rto = self.config.initial_rto_s
+        self._rtt: dict[int, RttEstimator] = {}  # per peer: paths to different agents differ
         self._tokens = 0.0
         self._tokens_at: float | None = None
         self._next_expire = -math.inf
@@ -244,8 +315,19 @@ class ReliableEndpoint:
 
     @property
     def rto(self) -> float:
-        """Current base retransmission timeout, seconds."""
-        return self._rto
+        """Largest current base retransmission timeout over the peers, seconds (initial_rto_s if none)."""
+        return max((e.rto for e in self._rtt.values()), default=self.config.initial_rto_s)
+
+    def rtt_estimate(self, peer: int) -> RttEstimator:
+        """The RFC 6298 estimator of the path to ``peer`` (created with initial_rto_s if new)."""
+        return self._peer(peer)
+
+    def _peer(self, peer: int) -> RttEstimator:
+        e = self._rtt.get(peer)
+        if e is None:
+            e = self._rtt[peer] = RttEstimator(self.config.initial_rto_s, self.config.min_rto_s, self.config.max_rto_s,
+                                               self.config.backoff ** self.config.max_backoff_steps)
+        return e
 
     def send(self, message, dst: int, *, reliable: bool | None = None, message_id: int | None = None,
              resume: bool = False) -> int:
@@ -260,6 +342,11 @@ class ReliableEndpoint:
         msg_type, payload = encode_message(message)
         if reliable is None:
             reliable = type(message).RELIABLE
+        if self.node_id == SERVER_ID:
+            if not (0 <= dst <= MAX_AGENT_ID or dst == BROADCAST_ID):
+                raise ValueError(f"dst: the server sends to agents 0..{MAX_AGENT_ID} or {BROADCAST_ID}, got {dst}")
+        elif dst != SERVER_ID:
+            raise ValueError(f"dst: an agent sends only to the server ({SERVER_ID}), got {dst}")
         if reliable and dst == BROADCAST_ID:
             raise ValueError("dst: reliable delivery needs a unicast destination")
         if resume and (message_id is None or not reliable):
@@ -315,8 +402,12 @@ class ReliableEndpoint:
             raise RuntimeError("sequence numbers exhausted; start a new mission key")
         header = PacketHeader(self.node_id, dst, msg_type, flags, self._seq, mid, idx, count)
         self._seq += 1
-        self.channel.send(self.codec.seal(header, payload), dst)
+        datagram = self.codec.seal(header, payload)
+        self.channel.send(datagram, dst)
         self.stats.datagrams_sent += 1
+        by_type = self.stats.bytes_sent_by_type
+        name = _TYPE_NAMES.get(msg_type, str(msg_type))
+        by_type[name] = by_type.get(name, 0) + len(datagram)
 
     def _send_control(self, message, dst: int) -> None:
         msg_type, payload = encode_message(message)
@@ -400,7 +491,7 @@ class ReliableEndpoint:
             return
         if isinstance(msg, Ack):
             self.stats.acks_received += 1
-            self._apply_ack(h.sender, msg, now)
+            self._apply_ack(h.sender, msg, now, h.sequence)
             return
         # TransferQuery: a sender resumes; answer with everything we hold.
         st = self.reassembler.status(h.sender, msg.message_id)
@@ -427,10 +518,24 @@ class ReliableEndpoint:
             self._send_control(Ack(mid, n, cum, base, bitmap, query_reply=full and j == len(acks) - 1), sender)
             self.stats.acks_sent += 1
 
-    def _apply_ack(self, sender: int, ack: Ack, now: float) -> None:
+    def _apply_ack(self, sender: int, ack: Ack, now: float, seq: int = -1) -> None:
+        """Apply one Ack to the transfer it names.
+
+        The bitmap is a *selective* ack (as TCP SACK, RFC 2018 section 8): the receiver may
+        still drop fragments it reported (a partial evicted under its per-sender limits,
+        expired, or lost in a restart). So a transfer is done only when an Ack says the
+        message is *complete* (``cumulative == fragment_count``: the receiver reassembled and
+        delivered it), never because every fragment was once reported held. And the newest Ack
+        (highest header sequence: the receiver's latest state) takes back what it no longer
+        shows, so those fragments are sent again.
+        """
         t = self._transfers.get((sender, ack.message_id))
         if t is None or ack.fragment_count != t.count:
             return  # late ack of a finished transfer, or not ours
+        fresh = seq > t.last_ack_seq
+        if fresh:
+            t.last_ack_seq = seq
+        complete = ack.cumulative >= t.count
         newly = []
         if ack.cumulative > t.cum_acked:
             span = np.arange(t.cum_acked, ack.cumulative)
@@ -440,6 +545,7 @@ class ReliableEndpoint:
             newly.append(held[~t.acked[held]])
         if newly:
             new = np.unique(np.concatenate(newly))
+            est = self._peer(sender)
             if new.size:
                 t.backoff_level = 0  # the peer is alive and receiving: no reason to back off
                 t.last_progress = now
@@ -450,30 +556,65 @@ class ReliableEndpoint:
                     entry = t.inflight.pop(i, None)
                     if entry is None:
                         continue
+                    r = None
                     if entry[1] == 1:  # Karn: only unambiguous samples
-                        sample = now - entry[0] if sample is None else min(sample, now - entry[0])
+                        r = now - entry[0]
+                    elif entry[1] == 2 and now - entry[0] < 0.8 * est.min_rtt:
+                        # Acked sooner after the retransmission than any round trip ever took:
+                        # the ack is the first copy's, so the timeout was spurious (the fragment
+                        # sat in a queue) and now - first send is an unambiguous sample (as
+                        # Eifel, RFC 3522). Without it a queue longer than the RTO left every
+                        # fragment retransmitted, Karn's rule starved the estimator of samples
+                        # and a 10 Mbit/s upload sent 8x its size.
+                        r = now - entry[2]
+                    if r is not None and (sample is None or entry[0] > sample[0]):
+                        # One sample per Ack, from the latest-sent fragment it newly covers (as a
+                        # TCP ack echoes its newest segment): behind a bandwidth cap the fragments
+                        # of one window wait in a queue, and the earliest ones' short round trips
+                        # would hide the queue from the RTO.
+                        sample = (entry[0], r)
                     # RACK (RFC 8985): a retransmission acked sooner than any round trip seen
                     # can only be the ack of an earlier copy, so it says nothing about time.
-                    if entry[1] == 1 or now - entry[0] >= 0.8 * self._min_rtt:
+                    if entry[1] == 1 or now - entry[0] >= 0.8 * est.min_rtt:
                         t.rack_time = max(t.rack_time, entry[0])
                 if sample is not None:
-                    self._rtt_sample(sample)
+                    est.sample(sample[1])
+        if fresh and not complete:
+            self._take_back(t, ack, held)
         while t.cum_acked < t.count and t.acked[t.cum_acked]:
             t.cum_acked += 1
         if t.state == "querying" and ack.query_reply:
             t.state = "sending"  # earlier acks may be stale ones from before the reconnect
-        if t.n_acked == t.count:
+        if complete:
             self._finish(t, "done", now)
+        elif t.n_acked == t.count:
+            # All held but not reported complete: give the completing Ack one RTO to arrive.
+            t.probe_after = max(t.probe_after, now + self._peer(t.dst).effective_rto)
 
-    def _rtt_sample(self, r: float) -> None:
-        # RFC 6298 section 2, with the clock granularity term folded into min_rto_s.
-        self._min_rtt = min(self._min_rtt, r)
-        if self._srtt is None:
-            self._srtt, self._rttvar = r, r / 2.0
-        else:
-            self._rttvar = 0.75 * self._rttvar + 0.25 * abs(self._srtt - r)
-            self._srtt = 0.875 * self._srtt + 0.125 * r
-        self._rto = min(self.config.max_rto_s, max(self.config.min_rto_s, self._srtt + 4.0 * self._rttvar))
+    def _take_back(self, t: _Transfer, ack: Ack, held: np.ndarray) -> None:
+        """Un-ack fragments the receiver's newest Ack no longer shows (reneging)."""
+        lo = ack.base
+        # A bitmap of the maximum length may have been cut short: beyond it nothing is known.
+        hi = ack.base + 8 * len(ack.bitmap) if len(ack.bitmap) >= MAX_ACK_BITMAP_BYTES else t.count
+        lo, hi = max(lo, ack.cumulative), min(hi, t.count)
+        if hi <= lo:
+            return
+        region = t.acked[lo:hi].copy()
+        if not region.any():
+            return
+        rx = np.zeros(hi - lo, dtype=bool)
+        inside = held[(held >= lo) & (held < hi)]
+        rx[inside - lo] = True
+        lost = np.flatnonzero(region & ~rx) + lo
+        if lost.size == 0:
+            return
+        t.acked[lost] = False
+        t.n_acked -= int(lost.size)
+        t.reneged += int(lost.size)
+        self.stats.fragments_reneged += int(lost.size)
+        first = int(lost[0])
+        t.cum_acked = min(t.cum_acked, first)
+        t.next_new = min(t.next_new, first)
 
     # -- the sender pump ----------------------------------------------------------------------
     def _finish(self, t: _Transfer, state: str, now: float, reason: str = "") -> None:
@@ -506,7 +647,7 @@ class ReliableEndpoint:
         self._emit(t.dst, t.msg_type, FLAG_RELIABLE, t.message_id, idx, t.count, t.frags[idx])
         entry = t.inflight.get(idx)
         if entry is None:
-            t.inflight[idx] = [now, 1]
+            t.inflight[idx] = [now, 1, now]
         else:
             entry[0] = now
             entry[1] += 1
@@ -516,11 +657,20 @@ class ReliableEndpoint:
 
     def _pump(self, now: float) -> None:
         cfg = self.config
+        active: dict[int, int] = {}  # peer -> multi-fragment transfers already on the wire
+        for t in self._transfers.values():
+            if t.count > 1 and (t.sent > 0 or t.state == "querying"):
+                active[t.dst] = active.get(t.dst, 0) + 1
         # Smallest transfers first: a pose or encoding must not queue behind a 30 MB submap.
         for t in sorted(self._transfers.values(), key=lambda t: t.count - t.n_acked):
             if now - t.started > cfg.transfer_timeout_s:
                 self._finish(t, "failed", now, "transfer_timeout_s exceeded")
                 continue
+            if t.count > 1 and t.sent == 0 and t.state == "sending":
+                if active.get(t.dst, 0) >= cfg.max_multifragment_per_peer:
+                    t.last_progress = now  # waiting is not stalling
+                    continue
+                active[t.dst] = active.get(t.dst, 0) + 1
             if t.state == "querying":
                 if now >= t.query_due:
                     if t.query_tries >= cfg.query_retries:
@@ -529,7 +679,8 @@ class ReliableEndpoint:
                         self._send_control(TransferQuery(t.message_id, t.count, t.msg_type), t.dst)
                         self.stats.queries_sent += 1
                         t.query_tries += 1
-                        t.query_due = now + min(cfg.max_rto_s, self._rto * cfg.backoff ** (t.query_tries - 1))
+                        t.query_due = now + min(cfg.max_rto_s,
+                                                self._peer(t.dst).effective_rto * cfg.backoff ** (t.query_tries - 1))
                 if t.state == "querying":
                     continue
             if not self._pump_transfer(t, now):
@@ -544,28 +695,46 @@ class ReliableEndpoint:
         # RACK (RFC 8985): a fragment is lost once one sent more than a reordering window after
         # it has been acked. That needs acks, i.e. a live path, so it is never throttled: on a
         # lossy but live link every loss is repaired about one round trip later.
-        # Timeouts catch the rest (an outage, the tail of a transfer). Consecutive timeouts with
-        # no progress back off exponentially *per transfer* and, after the first, probe with
-        # only the two oldest fragments, so a dead path costs two datagrams per backoff period
-        # rather than a window. Any newly acked fragment resets this (in _apply_ack).
-        reo_wnd = self._min_rtt / 4.0 if math.isfinite(self._min_rtt) else 0.0
+        # Timeouts catch the rest (an outage, the tail of a transfer): each resends the oldest
+        # timed-out fragments (32, then 2) and doubles the path's RTO (RttEstimator.timed_out, kept
+        # until a valid sample), so a dead path costs two datagrams per backoff period. After
+        # two timeouts in a row without progress no new data goes out until a probe is
+        # answered. Any newly acked fragment resets the transfer's level (in _apply_ack).
+        est = self._peer(t.dst)
+        rto = est.effective_rto
+        reo_wnd = est.min_rtt / 4.0 if math.isfinite(est.min_rtt) else 0.0
         lost_before = t.rack_time - reo_wnd
         resend, timed = [], []
-        for idx, (sent_at, _) in t.inflight.items():
+        for idx, (sent_at, _, _) in t.inflight.items():
             if sent_at < lost_before:
                 resend.append((sent_at, idx))
-            elif now - sent_at >= self._rto:
+            elif now - sent_at >= rto:
                 timed.append((sent_at, idx))
         if timed and now >= t.probe_after:
             timed.sort()
-            resend += timed if t.backoff_level == 0 else timed[:2]
+            # At most 32 of the oldest (2 once the path looks dead): a timeout is as often a
+            # queue longer than the RTO as a loss, and resending a whole timed-out window
+            # (256) into a bandwidth-capped queue doubled the queue and the upload's bytes.
+            # The tail of a transfer (few in flight) is still resent at once; once acks of
+            # the resent ones come back, RACK finds the rest.
+            resend += timed[:32] if t.backoff_level == 0 else timed[:2]
             t.backoff_level = min(t.backoff_level + 1, cfg.max_backoff_steps)
-            t.probe_after = now + min(cfg.max_rto_s, self._rto * cfg.backoff ** t.backoff_level)
+            est.timed_out(now)
+            t.probe_after = now + est.effective_rto
         resend.sort()
         for _, idx in resend:
             if not self._take_tokens(now, len(t.frags[idx])):
                 return False
             self._send_fragment(t, idx, now)
+        if t.n_acked == t.count and not t.inflight:
+            # Every fragment was reported held, but no Ack said "complete" (lost, or the
+            # receiver dropped fragments since): ask for its current state, with backoff.
+            if now >= t.probe_after:
+                self._send_control(TransferQuery(t.message_id, t.count, t.msg_type), t.dst)
+                self.stats.completion_probes += 1
+                t.backoff_level = min(t.backoff_level + 1, cfg.max_backoff_steps)
+                t.probe_after = now + min(cfg.max_rto_s, rto * cfg.backoff ** t.backoff_level)
+            return True
         if t.backoff_level > 1:
             return True  # the path looks dead: no new data until a probe is answered
         limit = min(t.count, t.cum_acked + ACK_SPAN)

@@ -22,10 +22,15 @@ Ctrl-C reaches every process of the foreground group: agents stop after the curr
 and write what they have, the server flushes, and the runner scores the partial run
 (``"interrupted": true``). Every child is terminated (then killed) on the way out.
 
-Differences from deterministic mode: wall clock and real sockets, so numbers vary run to
-run; network impairments of the mission are not applied (loopback UDP); the server runs
-``server.service`` with its default alignment config (it has no option for the mission's
-``align`` overrides, which are recorded as ignored).
+Network conditions: the mission's per-link loss / bursts / latency / jitter / bandwidth are
+applied on the real UDP path by a seeded shim (cgsim.comms.impair.ImpairedChannel): every
+agent impairs what it sends (its "up" link, ``network/agent_<name>.json``) and the server what
+it sends to each agent (the "down" links, ``network/server.json``). The mission's ``align``
+overrides (and its view aligner) go to the server as ``--align-config align.json``.
+
+Differences from deterministic mode: wall clock and real sockets, so numbers vary run to run
+(the impairments are seeded per link and packet index, but which datagram is the n-th
+depends on timing), and a held datagram leaves when its process next polls (a few ms late).
 """
 
 from __future__ import annotations
@@ -116,6 +121,24 @@ def _write_gt_from_dataset(run_dir: Path, name: str, dataset: Path) -> None:
                         depth=np.stack(depths).astype(np.float32) if depths else np.zeros((0, K.height, K.width), np.float32))
 
 
+def _write_network_files(spec: MissionSpec, run_dir: Path) -> dict:
+    """network/server.json (down links by agent node id) and network/agent_<name>.json (the
+    agent's up link); returns name -> path (and "server")."""
+    from cgsim.comms import SERVER_ID
+    from cgsim.comms.impair import impairments_to_dict
+
+    d = run_dir / "network"
+    d.mkdir(parents=True, exist_ok=True)
+    out = {"server": d / "server.json"}
+    down = {i: spec.network.link_config(a.name, "down") for i, a in enumerate(spec.agents)}
+    out["server"].write_text(json.dumps(impairments_to_dict(spec.seed, down), indent=1))
+    for a in spec.agents:
+        out[a.name] = d / f"agent_{a.name}.json"
+        up = {SERVER_ID: spec.network.link_config(a.name, "up")}
+        out[a.name].write_text(json.dumps(impairments_to_dict(spec.seed, up), indent=1))
+    return out
+
+
 def _wait_merge(run_dir: Path, n_uploaded: int, timeout_s: float) -> bool:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -171,9 +194,15 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
         shutil.rmtree(state)
     env = _child_env()
     procs: list[subprocess.Popen] = []
+    net_files = _write_network_files(spec, run_dir)
+    align_file = run_dir / "align.json"
+    align_file.write_text(json.dumps({**spec.align, "view_aligner": spec.models.view_alignment,
+                                      "view_aligner_options": dict(spec.models.view_alignment_options)},
+                                     indent=1, default=str))
     server = subprocess.Popen([sys.executable, "-m", "server.service", "--port", "0", "--host", "127.0.0.1",
                                "--key-file", str(key_file), "--state-dir", str(state), "--out", str(run_dir),
-                               "--liveness-timeout", "60", "--log-level", "WARNING"],
+                               "--liveness-timeout", "60", "--log-level", "WARNING",
+                               "--impair", str(net_files["server"]), "--align-config", str(align_file)],
                               cwd=str(_repo_root()), env=env, stdout=subprocess.PIPE, stderr=open(run_dir / "server.log", "w"),
                               text=True)
     interrupted = False
@@ -187,8 +216,8 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
         t = time.perf_counter()
         for i, a in enumerate(spec.agents):
             cmd = [sys.executable, "-m", "cgsim.mission.distributed", "agent", "--run-dir", str(run_dir),
-                   "--agent", a.name, "--agent-id", str(i + 1), "--connect", addr, "--key-file", str(key_file),
-                   "--dataset", str(ds / a.name), "--position", str(i)]
+                   "--agent", a.name, "--agent-id", str(i), "--connect", addr, "--key-file", str(key_file),
+                   "--dataset", str(ds / a.name), "--position", str(i), "--impair", str(net_files[a.name])]
             if not progress:
                 cmd.append("--quiet")
             procs.append(subprocess.Popen(cmd, cwd=str(_repo_root()), env=env,
@@ -272,8 +301,9 @@ def _collect_facts(spec, run_dir: Path, ds: Path, interrupted: bool, server_stat
             "interrupted": interrupted, "frames_per_agent": frames, "sim_duration_s": spec_dur,
             "sim_end_s": spec_dur,
             "models": next(iter(agents.values()), {}).get("models", {}) | {
-                "align_overrides": "ignored (server.service runs its default AlignConfig)" if spec.align else None,
-                "network": "loopback UDP (mission network impairments not applied)"},
+                "view_alignment": spec.models.view_alignment,
+                "align_overrides": "applied (server.service --align-config align.json)" if spec.align else None,
+                "network": "loopback UDP with the mission's per-link impairments (cgsim.comms.impair, seeded)"},
             "agents": agents, "server": server_stats, "bandwidth_csv": "bandwidth.csv"}
 
 
@@ -290,11 +320,12 @@ def agent_main(argv: list[str] | None = None) -> int:
     p.add_argument("--position", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--upload-timeout", type=float, default=300.0)
+    p.add_argument("--impair", default=None, help="JSON impairments of this agent's uplink (cgsim.comms.impair)")
     args = p.parse_args(argv)
 
     from agents.collab_client import CollabClient, make_agent_endpoint
     from cgsim.cli.server_cmd import load_key_file
-    from cgsim.comms import UdpEndpoint
+    from cgsim.comms import SERVER_ID, UdpEndpoint
     from cgsim.datasets import load_sequence
     from cgsim.mission.deterministic import AgentLoop, _depth_model, make_encoder, peak_rss_mib, write_agent_outputs
 
@@ -312,11 +343,18 @@ def agent_main(argv: list[str] | None = None) -> int:
     depth_model = _depth_model(spec, cfg)
     seq = load_sequence(args.dataset)
     host, _, port = args.connect.rpartition(":")
-    udp = UdpEndpoint(peers={0: (host, int(port))})
+    udp = UdpEndpoint(peers={SERVER_ID: (host, int(port))})
     key = load_key_file(args.key_file)
     clock = time.monotonic
     t_start = clock()
-    client = CollabClient(args.agent_id, make_agent_endpoint(args.agent_id, udp, key, clock))
+    channel, up_link = udp, None
+    if args.impair:
+        from cgsim.comms.impair import ImpairedChannel, load_impairments
+
+        seed, links = load_impairments(args.impair)
+        channel = ImpairedChannel(udp, args.agent_id, links, seed=seed, clock=clock)
+        up_link = channel.link(SERVER_ID)
+    client = CollabClient(args.agent_id, make_agent_endpoint(args.agent_id, channel, key, clock))
     loop = AgentLoop(args.agent, args.agent_id, cfg, seq.intrinsics, seq.T_cam_imu, depth_model, encoder, client,
                      dynamic=enc_info["dynamic_keyframing"], match_threshold=spec.collab.match_threshold,
                      encode_every=spec.collab.encode_every)
@@ -325,7 +363,8 @@ def agent_main(argv: list[str] | None = None) -> int:
 
     def sample():
         bw["t"].append(clock() - t_start)
-        bw["up"].append(int(udp.stats.bytes_sent))
+        # offered uplink (before the impairment drops anything), as in deterministic mode
+        bw["up"].append(int(up_link.stats.bytes_sent if up_link is not None else udp.stats.bytes_sent))
         bw["down"].append(int(udp.stats.bytes_delivered))
 
     bar = None
@@ -352,6 +391,9 @@ def agent_main(argv: list[str] | None = None) -> int:
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(kf=len(loop.agent.keyframes), remote=loop.stats.remote_encodings, refresh=False)
+        sample()
+        explore_up, explore_s = bw["up"][-1], max(clock() - t_start, 1e-9)
+        explore_by_type = dict(client.endpoint.stats.bytes_sent_by_type)
         loop.finish()
         if not interrupted:
             loop.upload()
@@ -387,6 +429,10 @@ def agent_main(argv: list[str] | None = None) -> int:
            "dynamic_matches": loop.dk.matches if loop.dk else 0, "forced_keyframes": loop.dk.forced if loop.dk else 0,
            "submap_bytes": s.submap_bytes, "uploaded": uploaded, "upload_sim_seconds": s.upload_sim_seconds,
            "upload_retries": client.upload_retries, "depth_calls": loop.agent.depth_calls,
+           "bytes_up_exploration": explore_up, "bytes_up_exploration_per_s": explore_up / explore_s,
+           "bytes_up_exploration_by_type": explore_by_type, "pose_updates_sent": client.poses_sent,
+           "uplink_impairment": None if up_link is None else {
+               "packets_sent": up_link.stats.packets_sent, "dropped": dict(up_link.stats.dropped)},
            "peak_rss_mib": peak_rss_mib(),
            "models": {"depth": cfg.depth.model,
                       "depth_uses_ground_truth": bool(getattr(depth_model, "uses_ground_truth", False)),

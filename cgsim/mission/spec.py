@@ -315,8 +315,17 @@ def _scene_names() -> tuple[list[str], object]:
     return sorted(scenes._BUILTIN), scenes._PROCEDURAL
 
 
-def _check_scene(name, path: str) -> str:
+def _check_scene(name, path: str, base_dir: Path | None = None) -> str:
     name = _str(name, path)
+    from cgsim.sim.user_scene import is_user_scene
+
+    if is_user_scene(name):  # a user's MJCF or mesh file (docs/realism.md), relative to the mission file
+        p = Path(name).expanduser()
+        if not p.is_absolute() and base_dir is not None:
+            p = base_dir / p
+        if not p.is_file():
+            raise MissionError(path, f"scene file {str(p)!r} not found")
+        return str(p)
     builtin, procedural = _scene_names()
     if name not in builtin and not procedural.match(name):
         raise MissionError(path, f"unknown scene {name!r}; known: {', '.join(builtin)}, apartment-<seed>")
@@ -464,12 +473,12 @@ def _parse(d, src, base_dir) -> MissionSpec:
     name = _str(d.get("name", default_name), "name")
     if "scene" not in d:
         raise MissionError("scene", "missing (e.g. apartment, office, hall, apartment-<seed>)")
-    scene = _check_scene(d["scene"], "scene")
+    scene = _check_scene(d["scene"], "scene", base_dir)
     raw_agents = d.get("agents")
     if not isinstance(raw_agents, list) or not raw_agents:
         raise MissionError("agents", f"expected a non-empty list of agents, got {raw_agents!r}")
-    if len(raw_agents) > 30:
-        raise MissionError("agents", f"at most 30 agents (node ids 1..30), got {len(raw_agents)}")
+    if len(raw_agents) > 32:
+        raise MissionError("agents", f"at most 32 agents (node ids 0..31), got {len(raw_agents)}")
     agents = tuple(_agent(a, i, base_dir) for i, a in enumerate(raw_agents))
     names = [a.name for a in agents]
     for i, n in enumerate(names):

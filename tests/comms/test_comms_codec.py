@@ -7,6 +7,7 @@ import pytest
 
 from cgsim.comms import (
     BROADCAST_ID,
+    MAX_AGENT_ID,
     MAX_DATAGRAM,
     MAX_PAYLOAD,
     OVERHEAD,
@@ -17,6 +18,7 @@ from cgsim.comms import (
     PacketCodec,
     PacketHeader,
     ProtocolError,
+    SERVER_ID,
     ReplayError,
     ReplayWindow,
     TruncatedError,
@@ -28,25 +30,57 @@ KEY = bytes(range(32))
 
 
 def header(**kw):
-    base = dict(sender=3, dst=0, msg_type=2, flags=1, sequence=7, message_id=11, fragment_index=0,
+    base = dict(sender=3, dst=SERVER_ID, msg_type=2, flags=1, sequence=7, message_id=11, fragment_index=0,
                 fragment_count=1)
     base.update(kw)
     return PacketHeader(**base)
 
 
 def test_first_word_is_the_papers_layout():
-    h = header(sender=0b10101, dst=0b110011, msg_type=0b01110)
+    h = header(sender=0b10101, msg_type=0b01110)  # agent 21 -> server (destination 32)
     dgram = PacketCodec(KEY).seal(h, b"abc")
     (word, size) = struct.unpack(">HH", dgram[:4])
-    assert word == 0b10101_110011_01110
+    assert word == 0b10101_100000_01110
     assert size == 3
     assert len(dgram) == OVERHEAD + 3
+    # server -> agent 31: the sender field is 0, the destination says who it is for
+    down = PacketCodec(KEY).seal(header(sender=SERVER_ID, dst=0b11111, msg_type=0b01110), b"")
+    assert struct.unpack(">H", down[:2])[0] == 0b00000_011111_01110
+
+
+def test_all_32_agent_ids_round_trip_both_ways():
+    codec = PacketCodec(KEY)
+    for aid in range(MAX_AGENT_ID + 1):
+        up = header(sender=aid)
+        down = header(sender=SERVER_ID, dst=aid)
+        assert codec.open(codec.seal(up, b"u")).header == up
+        assert codec.open(codec.seal(down, b"d")).header == down
+    bc = header(sender=SERVER_ID, dst=BROADCAST_ID)
+    assert codec.open(codec.seal(bc, b"b")).header == bc
+
+
+def _raw(word, payload=b"x", key=KEY):
+    import hmac
+    import zlib
+    body = struct.pack(">HHBBIIII", word, len(payload), 2, 0, 1, 1, 0, 1) + payload
+    return body + struct.pack(">I", zlib.crc32(body)) + hmac.digest(key, body, "sha256")[:16]
+
+
+@pytest.mark.parametrize("word, field", [
+    ((4 << 11) | (7 << 5) | 2, "sender"),      # to agent 7 (so from the server) with sender field 4
+    ((4 << 11) | (40 << 5) | 2, "dst"),        # reserved destination 33..62
+    ((0 << 11) | (BROADCAST_ID << 5) | 0, "msg_type"),
+])
+def test_decoder_is_strict_about_direction(word, field):
+    with pytest.raises(MalformedError) as info:
+        PacketCodec(KEY).open(_raw(word))
+    assert info.value.field == field
 
 
 def test_seal_open_round_trip_and_limits():
     codec = PacketCodec(KEY)
     payload = bytes(range(256)) * 4 + b"x" * (MAX_PAYLOAD - 1024)
-    h = header(dst=BROADCAST_ID, fragment_index=4, fragment_count=9, sequence=2**32 - 1)
+    h = header(sender=SERVER_ID, dst=BROADCAST_ID, fragment_index=4, fragment_count=9, sequence=2**32 - 1)
     dgram = codec.seal(h, payload)
     assert len(dgram) == MAX_DATAGRAM
     pkt = codec.open(dgram)
@@ -56,7 +90,8 @@ def test_seal_open_round_trip_and_limits():
 
 
 @pytest.mark.parametrize("kw, field", [
-    (dict(sender=32), "sender"), (dict(dst=64), "dst"), (dict(msg_type=0), "msg_type"),
+    (dict(sender=33), "sender"), (dict(dst=64), "dst"), (dict(msg_type=0), "msg_type"),
+    (dict(dst=5), "dst"), (dict(sender=SERVER_ID, dst=SERVER_ID), "dst"), (dict(sender=SERVER_ID, dst=40), "dst"),
     (dict(flags=2), "flags"), (dict(fragment_index=1, fragment_count=1), "fragment_index"),
     (dict(fragment_count=0), "fragment_count"), (dict(sequence=-1), "sequence"),
 ])

@@ -3,12 +3,12 @@
 import numpy as np
 import pytest
 
-from cgsim.comms import MAX_PAYLOAD, FragmentError, PacketHeader, Reassembler, fragment_count, split_payload
+from cgsim.comms import MAX_PAYLOAD, SERVER_ID, FragmentError, PacketHeader, Reassembler, fragment_count, split_payload
 
 
 def headers(payload, sender=1, mid=5, msg_type=5, size=MAX_PAYLOAD):
     frags = split_payload(payload, size)
-    return [(PacketHeader(sender, 0, msg_type, 1, i, mid, i, len(frags)), f) for i, f in enumerate(frags)]
+    return [(PacketHeader(sender, SERVER_ID, msg_type, 1, i, mid, i, len(frags)), f) for i, f in enumerate(frags)]
 
 
 def test_split_sizes():
@@ -60,14 +60,14 @@ def test_inconsistent_fragments_are_rejected():
     with pytest.raises(FragmentError, match="count"):
         r.add(liar, f, now=0.0)
     with pytest.raises(FragmentError, match="payload"):
-        r.add(PacketHeader(1, 0, 5, 1, 9, 5, 2, h.fragment_count), b"", now=0.0)  # empty middle fragment
+        r.add(PacketHeader(1, SERVER_ID, 5, 1, 9, 5, 2, h.fragment_count), b"", now=0.0)  # empty middle fragment
 
 
 def test_limits_bound_memory():
     # A type limit of 10 kB: a header claiming 10**6 fragments is refused before any state exists.
     r = Reassembler(type_limit=lambda t: 10_000)
     with pytest.raises(FragmentError, match="fragment_count"):
-        r.add(PacketHeader(1, 0, 5, 1, 0, 1, 0, 10**6), b"x" * 100, now=0.0)
+        r.add(PacketHeader(1, SERVER_ID, 5, 1, 0, 1, 0, 10**6), b"x" * 100, now=0.0)
     assert r.partial_count() == 0
     # max_inflight_per_sender: a new partial evicts the least recently updated one.
     r = Reassembler(max_inflight_per_sender=2)

@@ -87,7 +87,7 @@ def test_5mb_over_50_percent_bursty_link_is_byte_exact():
     status = agent.transfer_status(mid, SERVER_ID)
     assert status.state == "done" and status.fragments_acked == status.fragment_count
     # The link really was that bad, in both directions.
-    for link in (net.link(1, 0), net.link(0, 1)):
+    for link in (net.link(1, SERVER_ID), net.link(SERVER_ID, 1)):
         lost = link.stats.dropped["burst_loss"] / link.stats.packets_sent
         assert lost == pytest.approx(0.5, abs=0.06)
     assert server.stats.rejected_integrity > 0  # corrupted datagrams were caught, not delivered
@@ -99,7 +99,7 @@ def test_reliable_transfer_is_deterministic():
         clock, net, rec, agent, server = setup(LinkConfig(loss=0.3, latency_s=0.01, jitter_s=0.01), seed=9)
         agent.send(submap(300_000), SERVER_ID)
         run_until(clock, [agent, server], lambda g: agent.pending_transfers == 0, max_time=60.0)
-        return clock.now, rec.data_indices(), net.link(1, 0).stats.as_dict()
+        return clock.now, rec.data_indices(), net.link(1, SERVER_ID).stats.as_dict()
     assert once() == once()
 
 
@@ -111,14 +111,14 @@ def test_resume_after_reconnect_skips_held_fragments():
         clock.advance(0.005)
         agent.poll()
         assert not server.poll()
-    net.set_up(0, 1, False)  # the radio drops out; the agent process restarts
+    net.set_up(SERVER_ID, 1, False)  # the radio drops out; the agent process restarts
     for _ in range(100):  # let what was already on the wire land (a 256-fragment window)
         clock.advance(0.005)
         server.poll()
     held = set(server.reassembler.held_indices(1, mid).tolist())
     count = agent.transfer_status(mid, SERVER_ID).fragment_count
     assert 500 <= len(held) < count
-    net.set_up(0, 1, True)
+    net.set_up(SERVER_ID, 1, True)
     rec2 = type(rec)(net.endpoint(1))
     agent2 = ReliableEndpoint(1, rec2, KEY, clock, initial_sequence=agent.next_sequence, initial_message_id=mid + 1)
     agent2.send(msg, SERVER_ID, message_id=mid, resume=True)
@@ -139,11 +139,11 @@ def test_transfer_survives_outage_without_resending_acked_fragments():
         agent.poll(), server.poll()
     acked_before = set(agent.acked_fragments(mid, SERVER_ID).tolist())
     first_pass = len(rec.sent)
-    net.set_up(0, 1, False)
+    net.set_up(SERVER_ID, 1, False)
     for _ in range(400):  # two seconds of outage: timeouts fire and back off
         clock.advance(0.005)
         agent.poll(), server.poll()
-    net.set_up(0, 1, True)
+    net.set_up(SERVER_ID, 1, True)
     run_until(clock, [agent, server], lambda g: agent.pending_transfers == 0, max_time=120.0)
     assert agent.transfer_status(mid, SERVER_ID).state == "done"
     later = [h.fragment_index for h, _ in rec.sent[first_pass:] if h.msg_type == Submap.TYPE_ID]
@@ -188,7 +188,7 @@ def test_unreliable_multifragment_and_broadcast():
         server.send(Bye("end"), BROADCAST_ID, reliable=True)
     got = run_until(clock, [agent, agent2, server], lambda g: False, max_time=0.05)
     kinds = sorted((n, type(r.message).__name__, r.broadcast) for n, r in got)
-    assert kinds == [(0, "KeyframeEncoding", False), (1, "Bye", True), (2, "Bye", True)]
+    assert kinds == [(1, "Bye", True), (2, "Bye", True), (SERVER_ID, "KeyframeEncoding", False)]
     assert server.stats.acks_sent == 0
 
 
@@ -198,3 +198,44 @@ def test_reliable_config_validation_names_field():
         ReliableConfig(window=0)
     with pytest.raises(ConfigError, match="min_rto_s"):
         ReliableConfig(min_rto_s=5.0, max_rto_s=1.0)
+
+
+def test_receiver_dropping_acked_fragments_never_yields_a_false_done():
+    """The 50 % loss bug's mechanism in isolation: the receiver evicts a half-received message
+    whose fragments it has acked. The sender must take those acks back, resend, and report
+    done only once the receiver says the message is complete."""
+    clock, net, rec, agent, server = setup(LinkConfig(latency_s=0.01, bandwidth_bps=20e6))
+    msg = submap(200_000)  # 173 fragments
+    mid = agent.send(msg, SERVER_ID)
+    got = []
+    while agent.transfer_status(mid, SERVER_ID).fragments_acked < 100:
+        clock.advance(0.001)
+        agent.poll()
+        got += server.poll()
+    assert got == []
+    assert server.reassembler.discard(1, mid)  # what eviction under the per-sender limit does
+    seen_done_before_delivery = False
+    while agent.pending_transfers and clock.now < 30.0:
+        clock.advance(0.001)
+        agent.poll()
+        got += server.poll()
+        st = agent.transfer_status(mid, SERVER_ID)
+        seen_done_before_delivery |= st.state == "done" and not got
+    assert not seen_done_before_delivery
+    assert agent.transfer_status(mid, SERVER_ID).state == "done"
+    assert [r.message.gaussians == msg.gaussians for r in got] == [True]
+    assert agent.stats.fragments_reneged >= 100
+
+
+def test_a_sender_keeps_few_multifragment_transfers_on_the_wire_per_peer():
+    clock, net, rec, agent, server = setup(LinkConfig(latency_s=0.05), rconfig=ReliableConfig(max_multifragment_per_peer=3))
+    rng = np.random.default_rng(0)
+    mids = [agent.send(KeyframeEncoding(1, i, 0.0, rng.normal(size=1024)), SERVER_ID) for i in range(10)]
+    clock.advance(0.001)
+    agent.poll()
+    started = {h.message_id for h, _ in rec.sent if h.msg_type == KeyframeEncoding.TYPE_ID}
+    assert len(started) == 3  # the rest wait without a datagram
+    got = run_until(clock, [agent, server], lambda g: agent.pending_transfers == 0, max_time=10.0)
+    assert sorted(r.message.keyframe_id for n, r in got if n == SERVER_ID) == list(range(10))
+    assert all(agent.transfer_status(m, SERVER_ID).state == "done" for m in mids)
+    assert server.reassembler.stats.messages_evicted == 0

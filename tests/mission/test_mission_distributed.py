@@ -44,4 +44,13 @@ def test_tiny_mission_distributed(tmp_path):
         assert (d / "agents" / n / "map.ply").is_file() and (d / "datasets" / n / "rgb.txt").is_file()
     assert (d / "global_map.ply").is_file() and (d / "report.md").is_file()
     assert m["server"].get("submaps_received") == 2
-    assert "loopback" in m["models"]["network"]
+    assert "loopback" in m["models"]["network"] and "impairments" in m["models"]["network"]
+    assert m["models"]["align_overrides"].startswith("applied")  # tiny.yaml has an `align:` block
+    assert json.loads((d / "align.json").read_text())["pose_iters"] == 30
+    # the mission's links were applied on the UDP path: agent_1's uplink has 10 % loss
+    facts = json.loads((d / "run.json").read_text())["agents"]
+    imp = facts["agent_1"]["uplink_impairment"]
+    assert imp["packets_sent"] > 0 and 0 < imp["dropped"].get("loss", 0) < 0.3 * imp["packets_sent"]
+    assert facts["agent_0"]["uplink_impairment"]["dropped"].get("loss", 0) == 0
+    for n in ("agent_0", "agent_1"):
+        assert 0 < facts[n]["bytes_up_exploration"] < facts[n]["bytes_up"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import math
 import importlib.util
 
 import pytest
@@ -63,7 +64,9 @@ def test_sweep_on_a_local_ray_instance_matches_the_local_run(tmp_path):
     assert ray_rows[0]["status"] == "ok", ray_rows[0]
     # the mission is deterministic: a Ray worker reproduces the in-process run exactly
     for k in ("agents", "keyframes", "global_ate_rmse_m", "bytes_up_total"):
-        assert ray_rows[0][k] == local_rows[0][k], k
+        a, b = ray_rows[0][k], local_rows[0][k]
+        assert a == b or (isinstance(a, float) and math.isnan(a) and math.isnan(b)), (k, a, b)
+    assert ray_rows[0]["keyframes"] >= 2
     import ray
     assert not ray.is_initialized()  # the sweep shut down the instance it started
 

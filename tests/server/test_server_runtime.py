@@ -91,7 +91,8 @@ def test_submaps_arrive_byte_exact_at_50_percent_loss(tmp_path):
     assert s.images.shape == (3, 48, 64, 3) and s.T_submap_cam.shape == (3, 4, 4)
     assert np.allclose(np.linalg.norm(s.encodings, axis=1), 1.0, atol=1e-3)
     assert w.server.endpoint.stats.rejected == 0 or True  # loss drops packets; nothing is forged
-    w.run(5.0, until=lambda: all(c.upload_done(0) for c in w.clients.values()))
+    # the completing Ack can need several probes at 50 % loss each way (each gets through 3 in 8)
+    w.run(20.0, until=lambda: all(c.upload_done(0) for c in w.clients.values()))
     assert all(c.upload_done(0) for c in w.clients.values())
 
 
@@ -197,14 +198,14 @@ def test_vanished_agent_is_marked_silent_and_catches_up_when_back():
     w = Mission(config=cfg)
     a, b = w.add_agent(1), w.add_agent(2)
     w.run(0.5)
-    w.net.set_up(0, 2, False)
+    w.net.set_up(SERVER_ID, 2, False)
     w.run(3.0)
     assert w.server.registry.get(2).state == "silent"
     for j in range(4):
         a.send_encoding(j, float(j), unit(rng))
     w.run(2.0)
     assert w.received[2] == [] and not w.server.cache.state(2).inflight
-    w.net.set_up(0, 2, True)
+    w.net.set_up(SERVER_ID, 2, True)
     w.run(5.0)
     assert w.server.registry.get(2).state == "active" and w.server.registry.get(2).reconnects >= 1
     assert {e.keyframe_id for e in w.received[2]} == {0, 1, 2, 3}
@@ -221,3 +222,19 @@ def test_pose_updates_and_bye_are_recorded():
     w.run(1.0)
     assert w.server.poses[(1, 7)][2][:3] == pytest.approx((1, 2, 3))
     assert w.server.registry.get(1).state == "left"
+
+
+def test_32_agents_node_ids_0_to_31_register_and_get_every_other_encoding():
+    rng = np.random.default_rng(32)
+    w = Mission(LinkConfig(latency_s=0.01, loss=0.02), seed=32)
+    for aid in range(32):
+        w.add_agent(aid, K_SMALL if aid % 2 else K_OTHER)
+    w.run(1.0)
+    assert sorted(w.server.registry.agents) == list(range(32))
+    assert w.server.registry.get(0).name == "agent_0" and w.server.registry.get(31).intrinsics == K_SMALL
+    for aid, c in w.clients.items():
+        c.send_encoding(aid, 0.0, unit(rng, 64))
+    w.run(6.0, until=lambda: all(len(w.received[a]) == 31 for a in range(32)))
+    for aid in range(32):
+        assert sorted(e.agent_id for e in w.received[aid]) == [a for a in range(32) if a != aid]
+    assert w.server.endpoint.stats.rejected_malformed == 0

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cgsim.comms import UdpEndpoint
+from cgsim.comms import SERVER_ID, UdpEndpoint
 
 from agents.collab_client import CollabClient, make_agent_endpoint
 from cgsim.cli.server_cmd import KeyFileError, load_key_file
@@ -45,7 +45,7 @@ def test_server_process_over_udp_exchanges_encodings_collects_a_submap_and_exits
         rng = np.random.default_rng(0)
         clients = {}
         for aid, K in ((1, K_SMALL), (2, K_OTHER)):
-            udp = UdpEndpoint(peers={0: addr})
+            udp = UdpEndpoint(peers={SERVER_ID: addr})
             socks.append(udp)
             ep = make_agent_endpoint(aid, udp, KEY, time.monotonic)
             clients[aid] = CollabClient(aid, ep, heartbeat_interval_s=0.2)
@@ -116,3 +116,18 @@ def test_service_main_reports_a_bad_key_file(tmp_path):
                         "--state-dir", str(tmp_path / "s")], cwd=ROOT, env=env, capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "key file" in r.stderr
+
+
+def test_align_config_file_overrides_nested_fields_and_names_bad_ones(tmp_path):
+    from server.service import load_align_config
+
+    p = tmp_path / "align.json"
+    p.write_text(json.dumps({"pose_iters": 30, "view_aligner": "geometric", "candidates": {"top_k": 7}}))
+    cfg = load_align_config(p)
+    assert cfg.pose_iters == 30 and cfg.candidates.top_k == 7 and cfg.candidates.max_verified == 12
+    y = tmp_path / "align.yaml"
+    y.write_text("render_iters: 2\ncandidates:\n  feature: orb\n")
+    assert load_align_config(y).candidates.feature == "orb"
+    p.write_text(json.dumps({"candidates": {"top_kk": 7}}))
+    with pytest.raises(ValueError, match="unknown field candidates.top_kk"):
+        load_align_config(p)

@@ -1,0 +1,59 @@
+"""End to end through the CLI: `cgsim dataset` -> `cgsim server` process -> `cgsim agent` process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+pytestmark = pytest.mark.slow
+
+
+def _cgsim(*args):
+    return [sys.executable, "-m", "cgsim.cli.main", *args]
+
+
+def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    env.setdefault("MUJOCO_GL", "egl")
+    ds = tmp_path / "ds"
+    r = subprocess.run(_cgsim("dataset", "--scene", "apartment", "--agents", "1", "--profile", "square",
+                              "--seconds", "1.2", "--width", "64", "--height", "48", "--fps", "5",
+                              "--out", str(ds)), cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert (ds / "agent_0" / "rgb.txt").is_file()
+    key = tmp_path / "mission.key"
+    key.write_text("00112233445566778899aabbccddeeff00112233445566778899aabbccddeeff\n")
+    cfg = tmp_path / "slam.yaml"
+    cfg.write_text("mapping: {iterations_per_keyframe: 4}\ntracking: {gn_iterations: 4}\n")
+    state = tmp_path / "state"
+    srv = subprocess.Popen(_cgsim("server", "--port", "0", "--key-file", str(key), "--state-dir", str(state),
+                                  "--merge", "none", "--log-level", "WARNING"),
+                           cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        line = srv.stdout.readline()
+        assert "listening on" in line, (line, srv.stderr.read() if srv.poll() is not None else "")
+        addr = line.strip().rsplit(" ", 1)[-1]
+        out = tmp_path / "agent"
+        a = subprocess.run(_cgsim("agent", "--connect", addr, "--key-file", str(key), "--dataset", str(ds / "agent_0"),
+                                  "--agent-id", "0", "--out", str(out), "--config", str(cfg), "--upload-timeout", "60"),
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert a.returncode == 0, (a.stdout[-2000:], a.stderr[-2000:])
+        summary = json.loads((out / "collab.json").read_text())
+        assert summary["uploaded"] is True and summary["frames"] == 7 and summary["keyframes"] >= 1  # 1.2 s at 5 fps
+        assert (out / "map.ply").is_file()
+        assert srv.poll() is None  # the server kept running
+    finally:
+        srv.send_signal(signal.SIGTERM)
+        rc = srv.wait(timeout=60)
+    assert rc == 0
+    stored = state / "submaps" / "agent00_submap000000.cgsm"
+    assert stored.is_file() and stored.stat().st_size == summary["submap_bytes"]
+    reg = json.loads((state / "registry.json").read_text())
+    assert reg["registry"]["agents"]["0"]["name"] == "agent_0"
