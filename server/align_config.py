@@ -61,6 +61,53 @@ class CandidateConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class PoseGraphConfig:
+    """Server-side pose graph over all merged keyframes (server/pose_graph.py)."""
+
+    odom_sigma_t_m: float = 0.01
+    """Odometry edge translation sigma (m), plus ``odom_sigma_t_rel`` x the step length."""
+    odom_sigma_t_rel: float = 0.05
+    odom_sigma_r_deg: float = 0.3
+    """Odometry edge rotation sigma (deg), plus ``odom_sigma_r_per_m`` x the step length (m)."""
+    odom_sigma_r_per_m: float = 1.0
+    match_sigma_t_m: float = 0.02
+    """Inter-agent / loop edge translation sigma (m), plus ``match_sigma_t_rel`` x the distance
+    between the two cameras: measured on apartment-two-agents, pairs seen from the same spot are
+    good to ~1 cm / 0.2 deg, pairs 0.9 m apart were 30-40 cm / 5-6 deg off (depth errors of the
+    lifted points grow with the baseline)."""
+    match_sigma_t_rel: float = 0.3
+    match_sigma_r_deg: float = 0.3
+    """Inter-agent / loop edge rotation sigma (deg), plus ``match_sigma_r_per_m`` x the camera distance."""
+    match_sigma_r_per_m: float = 5.0
+    match_min_inliers: int = 20
+    """Two-way reprojection inliers (< 3 px) a verified pair's own relative pose needs to become an edge."""
+    max_match_edges: int = 24
+    """Match edges per submap pair (verified pairs of the candidate stage first, then the spread ones)."""
+    spread_max_verified: int = 0
+    """Extra verified inter-agent pairs searched away from the candidate stage's ones (so that
+    edges cover the whole overlap, not one place); 0 = none."""
+    spread_top_k: int = 24
+    spread_gap_s: float = 1.5
+    """A proposal within this many seconds of a found pair on both sides is not proposed again."""
+    robust_scale: float = 3.0
+    """soft_l1 loss scale, in sigmas."""
+    max_iters: int = 30
+    """Levenberg-Marquardt iterations at most."""
+    gate_t_m: float = 2.0
+    """Match edges disagreeing with the rigidly merged poses by more than this (m) or
+    ``gate_r_deg`` are rejected before optimising (look-alikes)."""
+    gate_r_deg: float = 30.0
+    loop_min_gap_s: float = 3.0
+    """Loop candidates: keyframes of one agent at least this far apart in time."""
+    loop_max_verified: int = 8
+    """Stop verifying loop candidates of one submap after this many passed."""
+    loop_top_k: int = 24
+    """Loop candidates (encoding similarity, best first) verified at most per submap."""
+    anchor_depth_m: float = 1.5
+    """Gaussians follow the keyframe whose point this far along its optical axis is nearest."""
+
+
+@dataclass(frozen=True, slots=True)
 class AlignConfig:
     """Submap-to-submap alignment: view aligner, two-stage Procrustes, refinements."""
 
@@ -77,6 +124,12 @@ class AlignConfig:
     path only when the direct estimate fails)."""
     direct_pairs: int = 10
     """Verified pairs (best first) whose 3D-3D matches are pooled for the direct estimate."""
+    direct_window_s: float = 0.5
+    """Pool only the verified pairs within this many seconds of the best one on both sides
+    (0 = the best ``direct_pairs`` wherever they are). A drifting agent's submap is rigid only
+    locally: pooling pairs from places seconds apart gave a T right nowhere (apartment 20 s:
+    9-107 cm / 3.7-6.4 deg at the matched pair with 0, 0.8-4.7 cm / 0.17-0.65 deg with 0.5, the
+    same global ATE after the pose graph, which takes the other places)."""
     direct_min_inliers: int = 20
     """Pooled reprojection inliers (< 3 px) the direct estimate needs to be accepted."""
     direct_px: float = 2.0
@@ -120,6 +173,17 @@ class AlignConfig:
     """Pixels count when both renders' accumulated opacity exceeds this."""
     render_max_depth_diff_m: float = 0.5
     """Pixels whose depths differ more than this are outliers (occlusion edges) and ignored."""
+    pose_graph: bool = False
+    """After each merge, optimise all merged keyframe poses in one SE(3) pose graph (odometry +
+    every verified inter-agent pair + loop edges) and deform each submap's Gaussians with their
+    anchor keyframe's correction (server/pose_graph.py). Off (default): the paper's rigid merge.
+    Off by default because it did not lower global ATE robustly: -2.5 cm on the 20 s apartment
+    runs with direct_window_s=0 and the VLAD codebook before 18:21, +0.9 / +1.5 cm with the final
+    defaults and codebook, -0.3 cm on the demo (benchmarks/results/align_pose_graph.md)."""
+    loop_closure: bool = False
+    """With ``pose_graph``: also search each submap for its own revisits (encoding similarity +
+    the same geometric verification) and add them as loop edges."""
+    pose_graph_config: PoseGraphConfig = field(default_factory=PoseGraphConfig)
     max_pairs_tried: int = 3
     """Verified candidate pairs tried (best first) before an alignment is declared failed."""
     device: str = "cpu"

@@ -303,7 +303,8 @@ def _depth_check(fa, fb, n_matches, mi, intr_a, intr_b, depth_a, depth_b, cfg) -
 
 
 def encoding_candidates(enc_a: np.ndarray, enc_b: np.ndarray, top_k: int = 5, min_similarity: float = 0.5,
-                        mutual: bool = False, per_keyframe: int = 0) -> list[tuple[int, int, float]]:
+                        mutual: bool = False, per_keyframe: int = 0, mask: np.ndarray | None = None
+                        ) -> list[tuple[int, int, float]]:
     """Keyframe pairs by cosine similarity of L2-normalised encodings [Ka, D], [Kb, D].
 
     Returns up to ``top_k`` (i, j, similarity), best first, all >= ``min_similarity``; with
@@ -312,11 +313,15 @@ def encoding_candidates(enc_a: np.ndarray, enc_b: np.ndarray, top_k: int = 5, mi
     or of their column (a keyframe of b): a relative criterion, because the absolute
     similarities of weak encoders are low and scene dependent (docs/place_recognition.md), so
     every keyframe proposes its best partners and geometric verification decides.
+    ``mask`` [Ka, Kb] bool: pairs where it is False are never proposed (loop search within one
+    submap masks out keyframes close in time).
     """
     ea, eb = np.asarray(enc_a, np.float64), np.asarray(enc_b, np.float64)
     if ea.ndim != 2 or eb.ndim != 2 or ea.shape[1] != eb.shape[1]:
         raise ValueError(f"encoding_candidates: encodings must be [Ka, D] and [Kb, D], got {ea.shape}, {eb.shape}")
     S = ea @ eb.T
+    if mask is not None:
+        S = np.where(np.asarray(mask, dtype=bool), S, -np.inf)
     keep = S >= min_similarity
     if per_keyframe > 0:
         kr, kc = min(per_keyframe, S.shape[1]), min(per_keyframe, S.shape[0])
@@ -334,12 +339,13 @@ def encoding_candidates(enc_a: np.ndarray, enc_b: np.ndarray, top_k: int = 5, mi
     return [(int(ii[o]), int(jj[o]), float(S[ii[o], jj[o]])) for o in order]
 
 
-def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: dict | None = None
-                    ) -> list[CandidatePair]:
+def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: dict | None = None,
+                    mask: np.ndarray | None = None) -> list[CandidatePair]:
     """Verified candidate pairs between submaps ``sa`` and ``sb`` (server.submap.Submap), best first.
 
     ``cache`` (optional dict) memoises features per (agent, keyframe index) across calls.
     An empty list means "no verified candidate pair": the submaps are not merged.
+    ``mask`` [Ka, Kb]: only pairs where it is True are proposed (encoding_candidates).
     """
     cfg = config
     cache = {} if cache is None else cache
@@ -366,7 +372,7 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
 
     out = []
     for i, j, sim in encoding_candidates(sa.encodings, sb.encodings, cfg.top_k, cfg.min_similarity, cfg.mutual,
-                                         cfg.per_keyframe):
+                                         cfg.per_keyframe, mask):
         fa, fb = feats(sa, i), feats(sb, j)
         # Epipolar check first; depth (rendered on demand, cached) only for pairs that pass it.
         v = verify_pair(sa.images[i], sb.images[j], sa.intrinsics, sb.intrinsics, None, None, cfg, feats=(fa, fb))
@@ -390,6 +396,21 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
                 break
     out.sort(key=lambda c: -c.score)
     return out
+
+
+def find_loop_candidates(s, config: CandidateConfig = CandidateConfig(), cache: dict | None = None,
+                         min_gap_s: float = 3.0, top_k: int = 24, max_verified: int = 8) -> list[CandidatePair]:
+    """Verified revisits within one submap: keyframe pairs (i, j) with t_j - t_i >= ``min_gap_s``,
+    proposed by encoding similarity and verified exactly like pairs across submaps (an agent's
+    own loop closures; the paper has none). Best first."""
+    from dataclasses import replace
+
+    t = np.asarray(s.timestamps, dtype=np.float64)
+    mask = (t[None, :] - t[:, None]) >= min_gap_s
+    if not mask.any():
+        return []
+    cfg = replace(config, top_k=top_k, max_verified=max_verified)
+    return find_candidates(s, s, cfg, cache, mask=mask)
 
 
 def best_candidate(sa, sb, config: CandidateConfig = CandidateConfig(), cache: dict | None = None

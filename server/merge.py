@@ -45,6 +45,16 @@ def gt_relative(sa: Submap, sb: Submap) -> np.ndarray | None:
     return None if Ta is None or Tb is None else se3_inverse(Ta) @ Tb
 
 
+def gt_relative_local(sa: Submap, sb: Submap, i: int, j: int) -> np.ndarray | None:
+    """Ground-truth T_Sa_Sb *at keyframes i (of a) and j (of b)*: the transform that gives those
+    two cameras their true relative pose, T_Sa_ci (Tgt_w_ci^-1 Tgt_w_cj) T_Sb_cj^-1; None without gt.
+    Free of both agents' drift elsewhere (docs/metrics.md)."""
+    if sa.T_world_cam_gt is None or sb.T_world_cam_gt is None:
+        return None
+    return (sa.T_submap_cam[i] @ se3_inverse(sa.T_world_cam_gt[i]) @ sb.T_world_cam_gt[j]
+            @ se3_inverse(sb.T_submap_cam[j]))
+
+
 def dr_inliers(s1, s2, cands, *Ts) -> list[int]:
     return [reprojection_inliers(s1, s2, cands, T) for T in Ts]
 
@@ -76,6 +86,20 @@ def consensus_score(T: np.ndarray, pool) -> float:
     return float(np.clip(1.0 - r ** 2, 0.0, None).sum())
 
 
+def _direct_pool(s1: Submap, s2: Submap, candidates: list[CandidatePair], cfg: AlignConfig) -> list[CandidatePair]:
+    """The verified pairs pooled by the direct estimate: the best ``direct_pairs``, restricted
+    to those within ``direct_window_s`` of the best pair on both sides (0 = no restriction). A
+    drifting agent's submap is only locally rigid: pooling pairs from places seconds apart
+    gives a compromise that is right nowhere; the pose graph takes the other places."""
+    pool = candidates[: max(1, cfg.direct_pairs)]
+    if cfg.direct_window_s > 0 and pool:
+        c0 = pool[0]
+        ta, tb = s1.timestamps, s2.timestamps
+        pool = [c for c in pool if abs(ta[c.i] - ta[c0.i]) <= cfg.direct_window_s
+                and abs(tb[c.j] - tb[c0.j]) <= cfg.direct_window_s]
+    return pool
+
+
 @dataclass
 class Stage:
     """One pipeline stage: name, seconds, error vs ground truth (NaN without), details."""
@@ -102,13 +126,23 @@ class PairResult:
     stages: list[Stage] = field(default_factory=list)
     candidate: CandidatePair | None = None
     n_candidates: int = 0
+    t_a: float | None = None
+    """Timestamps of the matched keyframes (``candidate.i`` in a, ``candidate.j`` in b): the
+    scorer finds the pair by time (docs/metrics.md, local error)."""
+    t_b: float | None = None
+    trans_err_local_m: float = float("nan")
+    """Error against the ground truth *at the matched keyframe pair* (gt_relative_local); the
+    translation part is the position error of s2's matched camera mapped into s1."""
+    rot_err_local_deg: float = float("nan")
 
     def to_dict(self) -> dict:
         d = {"a": self.a, "b": self.b, "merged": self.merged, "reason": self.reason,
              "trans_err_m": self.trans_err_m, "rot_err_deg": self.rot_err_deg, "seconds": self.seconds,
              "T_a_b": None if self.T_a_b is None else np.asarray(self.T_a_b).tolist(),
              "candidate": None if self.candidate is None else self.candidate.to_dict(),
-             "n_candidates": self.n_candidates, "stages": [asdict(s) for s in self.stages]}
+             "n_candidates": self.n_candidates, "t_a": self.t_a, "t_b": self.t_b,
+             "trans_err_local_m": self.trans_err_local_m, "rot_err_local_deg": self.rot_err_local_deg,
+             "stages": [asdict(s) for s in self.stages]}
         return _jsonable(d)
 
 
@@ -166,7 +200,7 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
     # 1) Direct metric estimate from the verified pairs alone (two-way reprojection, refine.py).
     if cfg.init in ("auto", "direct"):
         t0 = time.perf_counter()
-        dr = direct_alignment(s1, s2, candidates[: max(1, cfg.direct_pairs)], cfg.direct_px)
+        dr = direct_alignment(s1, s2, _direct_pool(s1, s2, candidates, cfg), cfg.direct_px)
         if dr is not None and dr.n_inliers >= cfg.direct_min_inliers:
             T_direct = dr.T_S1_S2
         stage("direct", t0, T_direct, **({"n_inliers": 0} if dr is None else {
@@ -226,6 +260,7 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
         res.seconds = time.perf_counter() - t_start
         return res
     res.candidate = view_cand if (T_direct is None and view_cand is not None) else candidates[0]
+    res.t_a, res.t_b = float(s1.timestamps[res.candidate.i]), float(s2.timestamps[res.candidate.j])
 
     if cfg.render_refine:
         t0 = time.perf_counter()
@@ -239,7 +274,7 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
         if dr is not None and cfg.render_guard:
             # Keep the correction only if the (metric, outlier-free) pooled reprojection
             # evidence does not get worse: render losses are fooled by depth-biased maps.
-            n0, n1 = dr_inliers(s1, s2, candidates[: max(1, cfg.direct_pairs)], T, rr.T_S1_S2)
+            n0, n1 = dr_inliers(s1, s2, _direct_pool(s1, s2, candidates, cfg), T, rr.T_S1_S2)
             info = {"reproj_inliers_before": n0, "reproj_inliers_after": n1, "kept": n1 >= n0}
         if info.get("kept", True):
             T = rr.T_S1_S2
@@ -248,6 +283,10 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
     res.merged, res.T_a_b = True, T
     if gt is not None:
         res.trans_err_m, res.rot_err_deg = pose_error(T, gt)
+    gl = gt_relative_local(s1, s2, res.candidate.i, res.candidate.j)
+    if gl is not None:  # translation error at the matched camera of s2 (no lever arm to the origin)
+        Tj = s2.T_submap_cam[res.candidate.j]
+        res.trans_err_local_m, res.rot_err_local_deg = pose_error(T @ Tj, gl @ Tj)
     res.seconds = time.perf_counter() - t_start
     return res
 
@@ -270,10 +309,14 @@ class GlobalMap:
         self.pending: list[str] = []
         self.pending_reason: dict[str, str] = {}
         self.results: list[PairResult] = []
-        self.sizes: dict[str, tuple[int, int]] = {}
-        self._pieces: list = []
+        self.T_ref_kf: dict[str, np.ndarray] = {}
+        """Keyframe poses in the reference frame after the pose graph (empty when it is off)."""
+        self.pose_graph_info: dict = {}
+        self._sizes: dict[str, tuple[int, int]] = {}
+        self._pieces: list | None = []
         self._feature_cache: dict = {}
         self._cand_cache: dict[tuple[str, str], list[CandidatePair]] = {}
+        self._edge_cache: dict = {}
 
     @property
     def aligner(self) -> ViewAligner:
@@ -340,25 +383,163 @@ class GlobalMap:
             if r.merged:
                 T_ref_s = self.T_ref_sub[m] @ r.T_a_b
                 self._insert(s, T_ref_s)
+                if self.config.pose_graph:
+                    self._optimise(r)
                 return r
             last = r
         return last
 
     def _insert(self, s: Submap, T_ref_s: np.ndarray) -> None:
         self.T_ref_sub[s.agent] = T_ref_s
-        g = s.gaussians.detach().transform(T_ref_s)
-        before = len(g)
-        if self.merge_config.prune_duplicates and self._pieces:
-            g = self._prune(g)
-        self.sizes[s.agent] = (before, len(g))
-        self._pieces.append(g)
+        self._pieces = None  # rebuilt on demand (the pose graph may move earlier submaps too)
 
-    def _prune(self, g):
+    # ------------------------------------------------------------------ pose graph
+
+    def _match_edges(self, sa: Submap, sb: Submap, cands: list[CandidatePair], kind: str) -> list:
+        """Edges from verified pairs, each pair's relative pose fitted from its own matches."""
+        from .pose_graph import Edge
+
+        key = (sa.agent, sb.agent, kind)
+        if key in self._edge_cache:
+            return self._edge_cache[key]
+        pg = self.config.pose_graph_config
+        out = []
+        for c in cands[: max(0, pg.max_match_edges)]:
+            dr = direct_alignment(sa, sb, [c], self.config.direct_px)
+            if dr is None or dr.n_inliers < pg.match_min_inliers:
+                continue
+            Z = se3_inverse(sa.T_submap_cam[c.i]) @ dr.T_S1_S2 @ sb.T_submap_cam[c.j]
+            d = float(np.linalg.norm(Z[:3, 3]))
+            out.append(Edge(kind, sa.agent, c.i, sb.agent, c.j, Z, pg.match_sigma_t_m + pg.match_sigma_t_rel * d,
+                            np.deg2rad(pg.match_sigma_r_deg + pg.match_sigma_r_per_m * d),
+                            {"n_inliers": dr.n_inliers, "rms_px": dr.rms_px}))
+        self._edge_cache[key] = out
+        return out
+
+    def _spread_candidates(self, sa: Submap, sb: Submap, cands: list[CandidatePair]) -> list[CandidatePair]:
+        """More verified pairs for the pose graph, away from the ones found (the candidate stage
+        stops at the best few, which tend to sit at one place): keyframe pairs within
+        ``spread_gap_s`` of a found pair on both sides are masked out, the rest proposed
+        (best similarity first) and verified as usual."""
+        from dataclasses import replace
+
+        pg = self.config.pose_graph_config
+        key = (sa.agent, sb.agent, "spread")
+        if pg.spread_max_verified <= 0:
+            return []
+        if key not in self._edge_cache:
+            ta, tb = np.asarray(sa.timestamps), np.asarray(sb.timestamps)
+            mask = np.ones((len(ta), len(tb)), dtype=bool)
+            for c in cands:
+                mask &= ~((np.abs(ta - ta[c.i])[:, None] < pg.spread_gap_s) & (np.abs(tb - tb[c.j])[None] < pg.spread_gap_s))
+            cfg = replace(self.config.candidates, top_k=pg.spread_top_k, max_verified=pg.spread_max_verified,
+                          per_keyframe=1)
+            self._edge_cache[key] = find_candidates(sa, sb, cfg, self._feature_cache, mask=mask) if mask.any() else []
+        return self._edge_cache[key]
+
+    def _loop_edges(self, s: Submap) -> list:
+        from .candidates import find_loop_candidates
+
+        key = (s.agent, s.agent, "loop")
+        if key not in self._edge_cache:
+            pg = self.config.pose_graph_config
+            c = find_loop_candidates(s, self.config.candidates, self._feature_cache, pg.loop_min_gap_s,
+                                     pg.loop_top_k, pg.loop_max_verified)
+            self._edge_cache[key] = self._match_edges(s, s, c, "loop") if c else []
+        return self._edge_cache[key]
+
+    def _optimise(self, r: PairResult) -> None:
+        """Pose graph over every merged submap's keyframes (server/pose_graph.py), from the rigid
+        merges; its time and edge counts are recorded as stages of ``r``."""
+        from .pose_graph import odometry_edges, optimise_pose_graph
+
+        pg = self.config.pose_graph_config
+        t0 = time.perf_counter()
+        edges = []
+        for n in self.T_ref_sub:
+            sm = self.submaps[n]
+            edges += odometry_edges(n, sm.T_submap_cam, sm.timestamps, pg.odom_sigma_t_m, pg.odom_sigma_t_rel,
+                                    pg.odom_sigma_r_deg, pg.odom_sigma_r_per_m)
+        n_loop, t_loop = 0, 0.0
+        if self.config.loop_closure:
+            t1 = time.perf_counter()
+            for n in self.T_ref_sub:
+                L = self._loop_edges(self.submaps[n])
+                n_loop += len(L)
+                edges += L
+            t_loop = time.perf_counter() - t1
+            r.stages.append(Stage("loop_closure", t_loop, info={"n_loop_edges": n_loop}))
+            r.seconds += t_loop
+        t1 = time.perf_counter()
+        n_inter = 0
+        for (m, b), (cands, _) in self._cand_cache.items():
+            if m in self.T_ref_sub and b in self.T_ref_sub and cands:
+                cands = cands + self._spread_candidates(self.submaps[m], self.submaps[b], cands)
+                E = self._match_edges(self.submaps[m], self.submaps[b], cands, "inter")
+                n_inter += len(E)
+                edges += E
+        t_edges = time.perf_counter() - t1
+        poses0 = {n: T[None] @ self.submaps[n].T_submap_cam for n, T in self.T_ref_sub.items()}
+        ref = self.reference
+        gauge = (ref, int(np.argmin(self.submaps[ref].timestamps)))
+        res = optimise_pose_graph(poses0, edges, gauge, pg.robust_scale, pg.max_iters, gate_t_m=pg.gate_t_m,
+                                  gate_r_deg=pg.gate_r_deg)
+        self.T_ref_kf = res.poses
+        moved = {n: float(np.linalg.norm(res.poses[n][:, :3, 3] - poses0[n][:, :3, 3], axis=1).max())
+                 for n in poses0}
+        self.pose_graph_info = {"n_edges": res.n_edges, "cost_init": res.cost_init, "cost_final": res.cost_final,
+                                "nfev": res.nfev, "max_moved_m": moved, "seconds": res.seconds}
+        info = dict(self.pose_graph_info, edge_seconds=t_edges)
+        info.pop("seconds")
+        T_pg = None
+        if r.candidate is not None and r.a in res.poses and r.b in res.poses:
+            # The pair's relative submap pose implied by the graph at the matched keyframes.
+            ia, jb = r.candidate.i, r.candidate.j
+            T_pg = (self.submaps[r.a].T_submap_cam[ia] @ se3_inverse(res.poses[r.a][ia]) @ res.poses[r.b][jb]
+                    @ se3_inverse(self.submaps[r.b].T_submap_cam[jb]))
+        st = Stage("pose_graph", time.perf_counter() - t0 - t_loop, info=info)
+        gt = gt_relative(self.submaps[r.a], self.submaps[r.b])
+        if T_pg is not None and gt is not None:
+            st.trans_err_m, st.rot_err_deg = pose_error(T_pg, gt)
+        r.stages.append(st)
+        r.seconds += st.seconds
+        self._pieces = None
+
+    # ------------------------------------------------------------------ map building
+
+    def _build(self) -> None:
+        """Every merged submap's Gaussians in the reference frame (rigidly, or deformed with the
+        pose graph's keyframe corrections), optional duplicate pruning in merge order."""
+        from .pose_graph import deform_gaussians
+
+        pieces, sizes = [], {}
+        for n, T in self.T_ref_sub.items():
+            s = self.submaps[n]
+            if self.config.pose_graph and n in self.T_ref_kf:
+                g = deform_gaussians(s.gaussians, s.T_submap_cam, self.T_ref_kf[n],
+                                     self.config.pose_graph_config.anchor_depth_m)
+            else:
+                g = s.gaussians.detach().transform(T)
+            before = len(g)
+            if self.merge_config.prune_duplicates and pieces:
+                g = self._prune(g, pieces)
+            sizes[n] = (before, len(g))
+            pieces.append(g)
+        self._pieces, self._sizes = pieces, sizes
+
+    @property
+    def sizes(self) -> dict[str, tuple[int, int]]:
+        """Gaussians per merged submap (before, after duplicate pruning)."""
+        if self._pieces is None:
+            self._build()
+        return self._sizes
+
+    def _prune(self, g, pieces):
         from scipy.spatial import cKDTree
 
         cfg = self.merge_config
-        ref = torch.cat([p.means for p in self._pieces]).numpy()
-        ref_c = torch.cat([p.colors for p in self._pieces]).numpy()
+        ref = torch.cat([p.means for p in pieces]).numpy()
+        ref_c = torch.cat([p.colors for p in pieces]).numpy()
         tree = cKDTree(ref)
         d, j = tree.query(g.means.numpy(), k=1, distance_upper_bound=cfg.prune_radius_m)
         near = np.isfinite(d)
@@ -372,7 +553,15 @@ class GlobalMap:
     def gaussians(self):
         from cgsim.splat.gaussian_map import GaussianMap
 
+        if self._pieces is None:
+            self._build()
         return GaussianMap.concat(self._pieces) if self._pieces else GaussianMap.empty()
+
+    def keyframe_poses(self, name: str) -> np.ndarray:
+        """T_ref_kf [K, 4, 4] of a merged submap: the pose graph's, else the rigid merge's."""
+        if name in self.T_ref_kf:
+            return self.T_ref_kf[name]
+        return self.T_ref_sub[name][None] @ self.submaps[name].T_submap_cam
 
     def trajectories(self, every_frame: bool = False) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """Per merged agent: (timestamps [K], T_ref_cam [K, 4, 4]) of its keyframes (or of every
@@ -380,10 +569,16 @@ class GlobalMap:
         out = {}
         for name, T in self.T_ref_sub.items():
             s = self.submaps[name]
+            Tk = self.keyframe_poses(name)
             if every_frame and s.frame_poses is not None:
-                out[name] = (s.frame_timestamps, T[None] @ s.frame_poses)
+                if name in self.T_ref_kf:  # each frame follows the correction of its nearest keyframe in time
+                    C = Tk @ np.stack([se3_inverse(x) for x in s.T_submap_cam])
+                    k = np.abs(s.frame_timestamps[:, None] - s.timestamps[None, :]).argmin(1)
+                    out[name] = (s.frame_timestamps, C[k] @ s.frame_poses)
+                else:
+                    out[name] = (s.frame_timestamps, T[None] @ s.frame_poses)
             else:
-                out[name] = (s.timestamps, T[None] @ s.T_submap_cam)
+                out[name] = (s.timestamps, Tk)
         return out
 
     def global_ate(self):
@@ -392,11 +587,11 @@ class GlobalMap:
         from cgsim.eval.trajectory import ate
 
         est, ref = [], []
-        for name, T in self.T_ref_sub.items():
+        for name in self.T_ref_sub:
             s = self.submaps[name]
             if s.T_world_cam_gt is None:
                 return None
-            est.append(T[None] @ s.T_submap_cam)
+            est.append(self.keyframe_poses(name))
             ref.append(s.T_world_cam_gt)
         if not est or sum(len(e) for e in est) < 3:
             return None
@@ -439,6 +634,7 @@ class GlobalMap:
                    "sizes": {n: {"before": b, "after": f} for n, (b, f) in self.sizes.items()},
                    "n_gaussians": len(self.gaussians),
                    "global_ate_rmse_m": None if a is None else float(a.rmse),
+                   "pose_graph": self.pose_graph_info if self.config.pose_graph else None,
                    "align_config": self.config.to_dict(), "merge_config": self.merge_config.to_dict()}
         (out / "pairs.json").write_text(json.dumps(self.pairs(), indent=1))
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))

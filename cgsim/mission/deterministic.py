@@ -451,7 +451,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
                        merge_stage=merge, state_dir=state)
     loops: list[AgentLoop] = []
     for i, a in enumerate(spec.agents):
-        aid = i + 1
+        aid = i  # node ids 0..31 (docs/protocol.md): agent_0 is node 0
         net.set_link(aid, SERVER_ID, spec.network.link_config(a.name, "up"))
         net.set_link(SERVER_ID, aid, spec.network.link_config(a.name, "down"))
         client = CollabClient(aid, make_agent_endpoint(aid, net.endpoint(aid), key, clock))
@@ -528,6 +528,13 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
         for b in bars:
             b.close()
         t_frames_end = clock.now
+        # Exploration uplink (issue #5 target <= 10 KB/s): everything an agent sent before its
+        # submap upload: encodings, pose updates, heartbeats, acks, retransmissions, headers.
+        explore_links = net.links()
+        explore_up = {lp.name: (explore_links[(lp.agent_id, SERVER_ID)].stats.bytes_sent
+                                if (lp.agent_id, SERVER_ID) in explore_links else 0,
+                                dict(lp.client.endpoint.stats.bytes_sent_by_type) if lp.client is not None else {})
+                      for lp in loops}
         for lp in loops:
             lp.finish()
         timings["render_s"] = render_s
@@ -547,7 +554,8 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
                         lp.stats.upload_sim_seconds = clock.now - t_up
                     if intr.flag:
                         return True
-                return not pending
+                # and everything queued behind a slow Init ack (encodings) has been delivered
+                return not pending and all(lp.client is None or lp.client.idle for lp in loops)
 
             while clock.now < deadline and not all_uploaded():
                 step_network(min(deadline, clock.now + 1.0), all_uploaded)
@@ -601,6 +609,11 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
             "dynamic_matches": s.dynamic_matches, "forced_keyframes": s.forced_keyframes,
             "submap_bytes": s.submap_bytes, "uploaded": s.uploaded, "upload_sim_seconds": s.upload_sim_seconds,
             "upload_retries": s.upload_retries, "depth_calls": lp.agent.depth_calls,
+            "bytes_up_exploration": int(explore_up[lp.name][0]),
+            "bytes_up_exploration_per_s": explore_up[lp.name][0] / sim_duration,
+            "bytes_up_exploration_by_type": explore_up[lp.name][1],
+            "pose_updates_sent": lp.client.poses_sent if lp.client is not None else 0,
+            "pose_updates_received": int(srv.pose_updates_by_agent.get(lp.agent_id, 0)),
             "link_up": _link_dict(net.link_config(lp.agent_id, SERVER_ID)),
             "link_down": _link_dict(net.link_config(SERVER_ID, lp.agent_id)),
         }

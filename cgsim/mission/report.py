@@ -72,9 +72,13 @@ def metrics_table(metrics: dict) -> str:
 
 
 def pairs_table(metrics: dict) -> str:
+    """Per pair: the error at the matched keyframes (``trans_err_m``, docs/metrics.md) and the
+    error against the all-keyframe fit (``trans_err_fit_m``, includes the agents' drift)."""
     rows = [[str(p["a"]), str(p["b"]), fmt(p.get("merged")), fmt(_cm(p.get("trans_err_m"))), fmt(p.get("rot_err_deg")),
+             fmt(_cm(p.get("trans_err_fit_m"))), fmt(p.get("rot_err_fit_deg")),
              fmt(p.get("seconds")), str(p.get("reason") or "")] for p in metrics.get("pairs", [])]
-    return _md_table(["a", "b", "merged", "trans err [cm]", "rot err [deg]", "seconds", "reason"], rows)
+    return _md_table(["a", "b", "merged", "trans err [cm]", "rot err [deg]", "trans err, all-KF fit [cm]",
+                      "rot err, all-KF fit [deg]", "seconds", "reason"], rows)
 
 
 SUMMARY_KEYS = (
@@ -240,7 +244,15 @@ def write_report(run_dir: str | Path, metrics: dict | None = None, *, figures: b
     lines += ["## Submap alignment", ""]
     if metrics.get("pairs"):
         lines += [f"Reference submap: `{metrics.get('reference')}`; merged: "
-                  f"{', '.join(f'`{n}`' for n in metrics.get('merged', [])) or 'none'}.", "", pairs_table(metrics), ""]
+                  f"{', '.join(f'`{n}`' for n in metrics.get('merged', [])) or 'none'}.", "", pairs_table(metrics), "",
+                  "Errors at the matched keyframe pair; the all-KF fit column also counts both agents' "
+                  "drift (docs/metrics.md).", ""]
+        pg = metrics.get("pose_graph")
+        if pg:
+            n = pg.get("n_edges", {})
+            lines += [f"Pose graph: {n.get('odom', 0)} odometry, {n.get('inter', 0)} inter-agent, "
+                      f"{n.get('loop', 0)} loop edges ({n.get('rejected', 0)} rejected); largest keyframe move "
+                      + ", ".join(f"`{k}` {100 * v:.1f} cm" for k, v in (pg.get("max_moved_m") or {}).items()) + ".", ""]
     else:
         lines += [str(metrics.get("merge_note") or "No submap pairs were aligned."), ""]
     if metrics.get("pending"):

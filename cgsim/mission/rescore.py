@@ -183,6 +183,54 @@ def _gt_at(run_dir: Path, name: str, t: np.ndarray):
     return Tg[ig]
 
 
+def _keyframes(run_dir: Path, name: str):
+    from cgsim.datasets import read_tum_trajectory
+
+    kp = run_dir / "agents" / name / "keyframes.txt"
+    if not kp.is_file() or kp.stat().st_size == 0:
+        return None
+    return read_tum_trajectory(kp)
+
+
+def _gt_relative_origin(run_dir: Path, a: str, b: str):
+    """Ground-truth T_Sa_Sb by the definition of the submap frames (each agent's first camera):
+    Tgt_w_a0^-1 Tgt_w_b0, with the agents' own first keyframe poses taken into account."""
+    ka, kb = _keyframes(run_dir, a), _keyframes(run_dir, b)
+    if ka is None or kb is None:
+        return None
+    from cgsim.geometry import se3_inverse
+
+    ga, gb = _gt_at(run_dir, a, ka[0][:1]), _gt_at(run_dir, b, kb[0][:1])
+    if ga is None or gb is None:
+        return None
+    # T_Sa_Sb = T_Sa_ca0 Tgt_ca0_cb0 T_Sb_cb0^-1 (T_S_c0 is the identity when the first keyframe
+    # is the first frame)
+    return ka[1][0] @ se3_inverse(ga[0]) @ gb[0] @ se3_inverse(kb[1][0])
+
+
+def _gt_relative_local(run_dir: Path, a: str, b: str, pair: dict):
+    """(ground-truth T_Sa_Sb at the matched keyframe pair, t_a, t_b, T_Sb_cj) or None: the
+    transform that gives the two matched cameras their true relative pose (docs/metrics.md)."""
+    from cgsim.geometry import se3_inverse
+
+    ka, kb = _keyframes(run_dir, a), _keyframes(run_dir, b)
+    c = pair.get("candidate") or {}
+    if ka is None or kb is None:
+        return None
+    ta, tb = pair.get("t_a"), pair.get("t_b")
+    if ta is None or tb is None:  # older pairs.json: keyframe indices into the submaps
+        if "i" not in c or "j" not in c or c["i"] >= len(ka[0]) or c["j"] >= len(kb[0]):
+            return None
+        ta, tb = float(ka[0][c["i"]]), float(kb[0][c["j"]])
+    i, j = int(np.argmin(np.abs(ka[0] - ta))), int(np.argmin(np.abs(kb[0] - tb)))
+    if abs(ka[0][i] - ta) > 1e-3 or abs(kb[0][j] - tb) > 1e-3:
+        return None
+    ga, gb = _gt_at(run_dir, a, ka[0][i:i + 1]), _gt_at(run_dir, b, kb[0][j:j + 1])
+    if ga is None or gb is None:
+        return None
+    return (ka[1][i] @ se3_inverse(ga[0]) @ gb[0] @ se3_inverse(kb[1][j]), float(ta), float(tb), kb[1][j])
+
+
 def score_global(run_dir: str | Path, names: list[str]) -> dict:
     """Pairs (with ground-truth alignment errors) and the global ATE of the merged map."""
     from cgsim.datasets import read_tum_trajectory
@@ -216,13 +264,35 @@ def score_global(run_dir: str | Path, names: list[str]) -> dict:
     for p in raw:
         d = {"a": p.get("a"), "b": p.get("b"), "merged": bool(p.get("merged")), "reason": p.get("reason", ""),
              "seconds": float(p.get("seconds", 0.0)), "n_candidates": int(p.get("n_candidates", 0)),
-             "trans_err_m": _nan(), "rot_err_deg": _nan()}
+             "trans_err_m": _nan(), "rot_err_deg": _nan(), "error_definition": "local",
+             "trans_err_local_m": _nan(), "rot_err_local_deg": _nan(),
+             "trans_err_fit_m": _nan(), "rot_err_fit_deg": _nan(),
+             "trans_err_origin_m": _nan(), "rot_err_origin_deg": _nan()}
         T_ab = p.get("T_a_b")
         if T_ab is not None and d["a"] in T_wS and d["b"] in T_wS:
+            T_ab = np.asarray(T_ab, dtype=np.float64)
             gt = se3_inverse(T_wS[d["a"]]) @ T_wS[d["b"]]
-            d["trans_err_m"], d["rot_err_deg"] = _pose_error(np.asarray(T_ab, dtype=np.float64), gt)
-        d["stages"] = [{"name": s.get("name"), "seconds": s.get("seconds")} for s in p.get("stages", [])]
+            d["trans_err_fit_m"], d["rot_err_fit_deg"] = _pose_error(T_ab, gt)
+            g0 = _gt_relative_origin(run_dir, d["a"], d["b"])
+            if g0 is not None:
+                d["trans_err_origin_m"], d["rot_err_origin_deg"] = _pose_error(T_ab, g0)
+            gl = _gt_relative_local(run_dir, d["a"], d["b"], p)
+            if gl is not None:
+                # translation error where the data are: the matched camera of b placed in a's frame
+                # (a rotation error then costs no lever arm to a far-away submap origin)
+                Tbj = gl[3]
+                d["trans_err_local_m"], d["rot_err_local_deg"] = _pose_error(T_ab @ Tbj, gl[0] @ Tbj)
+                d["matched_t"] = [gl[1], gl[2]]
+            d["trans_err_m"], d["rot_err_deg"] = d["trans_err_local_m"], d["rot_err_local_deg"]
+        d["stages"] = [{"name": s.get("name"), "seconds": s.get("seconds"),
+                        "trans_err_fit_m": s.get("trans_err_m"), "rot_err_fit_deg": s.get("rot_err_deg")}
+                       for s in p.get("stages", [])]
         out["pairs"].append(d)
+    if summary.get("pose_graph"):
+        out["pose_graph"] = summary["pose_graph"]
+    ac = summary.get("align_config") or {}
+    out["align"] = {"pose_graph": bool(ac.get("pose_graph", False)), "loop_closure": bool(ac.get("loop_closure", False)),
+                    "init": ac.get("init")}
     # global ATE: every merged agent's keyframes in the reference frame, one SE(3) alignment
     est, ref, per = [], [], {}
     for n, rel in summary.get("agent_files", {}).items():
@@ -269,7 +339,9 @@ def score_run(run_dir: str | Path) -> dict:
         m["gaussians"] = _gaussian_count(run_dir / "agents" / n / "map.ply")
         for k in ("fps", "slam_seconds", "bytes_up", "bytes_down", "bytes_up_per_s", "bytes_down_per_s",
                   "encodings_sent", "remote_encodings", "dynamic_matches", "forced_keyframes", "submap_bytes",
-                  "uploaded", "upload_sim_seconds", "upload_retries", "depth_calls"):
+                  "uploaded", "upload_sim_seconds", "upload_retries", "depth_calls", "bytes_up_exploration",
+                  "bytes_up_exploration_per_s", "bytes_up_exploration_by_type", "pose_updates_sent",
+                  "pose_updates_received"):
             if k in af:
                 m[k] = af[k]
         metrics["agents"][n] = m

@@ -87,3 +87,24 @@ def test_no_candidate_is_reported_not_merged(subs):
     assert gm.pending == ["D"] and gm.merged == ["A"]
     with pytest.raises(ValueError, match="already received"):
         gm.add(subs["D"])
+
+
+def test_pose_graph_merge_deforms_and_scores(subs, tmp_path):
+    cfg = dataclasses.replace(AlignConfig(), pose_graph=True, loop_closure=True)
+    gm = GlobalMap(cfg)
+    gm.add(subs["A"])
+    r = gm.add(subs["B"])[0]
+    assert r.merged, r.reason
+    names = [s.name for s in r.stages]
+    assert names[-2:] == ["loop_closure", "pose_graph"]
+    info = r.stages[-1].info
+    assert info["n_edges"]["odom"] == len(subs["A"]) + len(subs["B"]) - 2 and info["n_edges"]["inter"] >= 1
+    assert info["cost_final"] <= info["cost_init"]
+    assert set(gm.T_ref_kf) == {"A", "B"}
+    assert gm.global_ate().rmse < 0.10
+    assert len(gm.gaussians) == len(subs["A"].gaussians) + len(subs["B"].gaussians)
+    # the local error at the matched pair and the pair's timestamps are recorded
+    assert np.isfinite(r.trans_err_local_m) and r.trans_err_local_m < 0.10 and r.t_a is not None
+    summary = gm.save(tmp_path)
+    assert summary["pose_graph"]["n_edges"]["inter"] >= 1
+    assert json.loads((tmp_path / "pairs.json").read_text())[0]["stages"][-1]["name"] == "pose_graph"
