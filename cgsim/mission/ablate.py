@@ -8,8 +8,9 @@ Families (``ABLATIONS``; extend with :func:`register_ablation`):
 - ``dynamic-kf``: dynamic keyframing on vs off.
 - ``packet-loss``: 0 / 10 / 30 / 50 % i.i.d. loss on every link.
 - ``depth-model``: simulated (noisy, labelled) vs oracle (ground-truth) depth.
-- ``realism``: every camera/IMU realism preset of ``cgsim.sim.realism.list_presets()``
-  (clean, phone, harsh) through the mission's ``realism`` field; "not available yet" in a
+- ``realism``: the realism presets of ``cgsim.sim.realism.list_presets()`` (clean, phone,
+  harsh), then each camera / IMU knob alone at its harsh strength (``camera.<knob>``,
+  ``imu.<knob>``), through the mission's ``realism`` field; "not available yet" in a
   checkout without the presets.
 
 Each variant is a deterministic run of the varied mission in ``OUT/<family>/<variant>/``;
@@ -96,17 +97,23 @@ def _realism_available() -> tuple[bool, str]:
     return True, ""
 
 
-def _realism(spec):
-    from cgsim.sim.realism import list_presets
+def _realism(spec, knobs: bool = True):
+    """clean / phone / harsh, then (``knobs``) every camera and IMU knob alone at its harsh
+    strength (``cgsim.sim.realism.knob_preset_names``), so a user sees what breaks the system."""
+    from cgsim.sim import realism
 
-    return [(f"realism {p}", spec.with_(realism=p)) for p in list_presets()]
+    names = list(realism.list_presets())
+    if knobs and hasattr(realism, "knob_preset_names"):
+        names += realism.knob_preset_names()
+    return [(f"realism {p}", spec.with_(realism=p)) for p in names]
 
 
 register_ablation("imu", "IMU pre-integration vs constant-velocity motion prior", _imu)
 register_ablation("dynamic-kf", "dynamic keyframing on vs off", _dynamic_kf)
 register_ablation("packet-loss", "packet loss 0 / 10 / 30 / 50 % on every link", _packet_loss)
 register_ablation("depth-model", "simulated vs oracle depth", _depth)
-register_ablation("realism", "camera-realism presets", _realism, _realism_available)
+register_ablation("realism", "realism presets clean / phone / harsh and each camera / IMU knob alone "
+                  "(harsh strength)", _realism, _realism_available)
 
 
 def variants(spec, what: str) -> list[tuple[str, object]]:
@@ -132,6 +139,50 @@ def run_ablation(spec, what: str, out_dir: str | Path, workers: int = 1, progres
     out = Path(out_dir) / what
     jobs = [Job(label, s, str(out / _slug(label)), record=record) for label, s in variants(spec, what)]
     rows = run_jobs(jobs, workers=workers, progress=progress)
-    _, _, md = write_table(rows, out, stem="ablation")
+    _, md_p, md = write_table(rows, out, stem="ablation")
+    if what == "realism":
+        md += "\n" + realism_details(rows)
+        md_p.write_text(md)
     header = f"Ablation `{what}` of mission `{spec.name}` (seed {spec.seed}): {ABLATIONS[what].description}\n\n"
     return rows, header + md
+
+
+def realism_details(rows: list[dict]) -> str:
+    """Per-variant detail read back from each run's metrics.json: per-agent ATE (SE(3) and
+    Sim(3)), PSNR, frames delivered (drops lower it), keyframes, and the alignment error of
+    merged agent pairs against ground truth (median translation / rotation; "-" without
+    pairs, e.g. a single-agent mission)."""
+    import json
+    import math
+
+    def cell(v, scale=1.0, nd=2):
+        return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{float(v) * scale:.{nd}f}"
+
+    def median(xs):
+        xs = sorted(x for x in xs if isinstance(x, (int, float)) and math.isfinite(x))
+        return None if not xs else (xs[len(xs) // 2] if len(xs) % 2 else 0.5 * (xs[len(xs) // 2 - 1] + xs[len(xs) // 2]))
+
+    head = ("| run | agent ATE SE3 [cm] | agent ATE Sim3 [cm] | Sim3 scale | PSNR [dB] | frames | KFs | "
+            "pairs merged | align err [cm] | align err [deg] |")
+    lines = ["Per-agent detail (mean over agents) and alignment error of merged pairs:", "", head,
+             "|" + "|".join("---" for _ in range(head.count("|") - 1)) + "|"]
+    for r in rows:
+        try:
+            m = json.loads((Path(r["run_dir"]) / "metrics.json").read_text())
+        except (OSError, ValueError, KeyError):
+            lines.append(f"| {r.get('label')} | " + " | ".join(["-"] * 9) + " |")
+            continue
+        ag = list(m.get("agents", {}).values())
+
+        def mean(k):
+            xs = [a.get(k) for a in ag if isinstance(a.get(k), (int, float)) and math.isfinite(a.get(k))]
+            return sum(xs) / len(xs) if xs else None
+
+        merged = [p for p in m.get("pairs", []) if p.get("merged")]
+        lines.append(" | ".join([
+            f"| {r.get('label')}", cell(mean("ate_rmse_m"), 100), cell(mean("ate_rmse_sim3_m"), 100),
+            cell(mean("sim3_scale"), 1, 3), cell(mean("psnr_db"), 1, 1), cell(mean("frames"), 1, 0),
+            cell(mean("keyframes"), 1, 0), str(len(merged)),
+            cell(median([p.get("trans_err_m") for p in merged]), 100),
+            cell(median([p.get("rot_err_deg") for p in merged]), 1)]) + " |")
+    return "\n".join(lines) + "\n"

@@ -9,8 +9,13 @@ delivers, knob by knob (:class:`cgsim.sim.realism.CameraEffects`; docs/realism.m
    those renders over *its own* exposure interval
    ``[t + tau_r - E/2, t + tau_r + E/2]``, ``tau_r = (r / (H - 1) - 0.5) * readout``. So
    the image centre row at the frame time t is the reference: **ground truth (pose,
-   depth) of a frame is the pose at t, the middle of the centre row's exposure.** Cost:
-   one render per time sample (about 5 for a 15 ms blur, 9-12 with rolling shutter).
+   depth) of a frame is the pose at t, the middle of the centre row's exposure.** The
+   number of time samples adapts to the true motion (:meth:`CameraPipeline.exposure_plan`,
+   :class:`PoseDepthSource.motion_px`): consecutive samples at most ``max_step_px`` apart
+   in the image, one for a still camera, at most the knobs' count. Each sample is one
+   render (method "render") or a reprojection of the frame's render through its
+   ground-truth depth (method "warp", cheaper but measurably less faithful:
+   docs/realism.md "Cost").
 2. **Illumination and auto-exposure**: a shared, seeded illumination level
    (piecewise-constant, 2**N(0, stops) after each Poisson step) times a per-agent gain
    from a first-order loop on the previous frame's mean brightness.
@@ -41,6 +46,7 @@ GAMMA = 2.2
 _TAG_NOISE, _TAG_STATUS, _TAG_LIGHT = 0xC0153, 0xD209, 0x11647
 _LIGHT_BLOCK_S = 10.0
 _MAX_RENDERS = 32
+_STILL_PX = 0.01  # image motion (px) over the window below which one sample is exact
 
 _TO_LINEAR = ((np.arange(256) / 255.0) ** GAMMA).astype(np.float32)
 
@@ -67,13 +73,26 @@ def vignetting_map(width: int, height: int, strength: float, cx: float | None = 
     return (1.0 / (1.0 + a * r2) ** 2).astype(np.float32)
 
 
+_POISSON_EXACT_BELOW_E = 20.0
+
+
 def add_sensor_noise(lin: np.ndarray, gain: float, full_well_e: float, read_noise_e: float,
                      rng: np.random.Generator) -> np.ndarray:
     """Poisson-Gaussian noise on a linear image [H, W, 3] that already includes ``gain``:
-    electrons = lin / gain * full_well (clipped to the well), shot + read noise, back."""
-    e = np.clip(lin / gain, 0.0, 1.0) * full_well_e
-    noisy = rng.poisson(e).astype(np.float32) + rng.normal(0.0, read_noise_e, e.shape).astype(np.float32)
-    return np.clip(noisy, 0.0, full_well_e) * (gain / full_well_e)
+    electrons = lin / gain * full_well (clipped to the well), shot + read noise, back.
+
+    Pixels with fewer than 20 expected electrons draw an exact Poisson count; brighter ones
+    draw shot + read noise as one Gaussian of the same mean and variance (e + read^2):
+    the Poisson skewness there is below 0.23, and the Gaussian draw is several times cheaper than
+    numpy's Poisson sampler.
+    """
+    e = np.clip(lin / np.float32(gain), 0.0, 1.0).astype(np.float32) * np.float32(full_well_e)
+    z = rng.standard_normal(e.shape, dtype=np.float32)
+    noisy = e + np.sqrt(e + np.float32(read_noise_e) ** 2) * z
+    dim = e < _POISSON_EXACT_BELOW_E
+    if dim.any():
+        noisy[dim] = rng.poisson(e[dim]).astype(np.float32) + np.float32(read_noise_e) * z[dim]
+    return np.clip(noisy, 0.0, full_well_e) * np.float32(gain / full_well_e)
 
 
 def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
@@ -86,24 +105,35 @@ def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     return np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
 
 
-def exposure_sampling(height: int, exposure_s: float, readout_s: float, blur_samples: int = 5,
-                      strips: int = 9) -> tuple[np.ndarray, np.ndarray]:
-    """Render times and per-row weights for blur and/or rolling shutter.
-
-    Returns (taus [M] s relative to the frame time, weights [H, M], rows sum to 1). Row r
-    integrates over [tau_r - E/2, tau_r + E/2]; each render stands for a time slot of
-    width delta around its tau, and a row's weight on it is the overlap of that slot with
-    the row's interval. Without blur (E = 0) the interval is one slot wide, so each row
-    blends the renders nearest its readout time.
-    """
+def exposure_count(exposure_s: float, readout_s: float, blur_samples: int = 5, strips: int = 9) -> int:
+    """The most time samples the knobs allow: ``blur_samples`` over the exposure alone;
+    with a rolling shutter, samples one blur slot (or one strip) apart over readout +
+    exposure, at most 32."""
     E, R = float(exposure_s), float(readout_s)
     if R <= 0:
-        n = max(int(blur_samples), 1)
-        taus = -E / 2 + (np.arange(n) + 0.5) * E / n
-        return taus, np.full((height, n), 1.0 / n)
+        return max(int(blur_samples), 1)
     delta = E / max(int(blur_samples), 1) if E > 0 else R / (max(int(strips), 2) - 1)
-    m = min(_MAX_RENDERS, int(math.ceil((R + E) / delta - 1e-9)) + 1)
-    taus = np.linspace(-(R + E) / 2, (R + E) / 2, m) if E > 0 else np.linspace(-R / 2, R / 2, m)
+    return min(_MAX_RENDERS, int(math.ceil((R + E) / delta - 1e-9)) + 1)
+
+
+def exposure_weights(height: int, exposure_s: float, readout_s: float, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Render times and per-row weights for ``m`` time samples.
+
+    Returns (taus [m] s relative to the frame time, weights [H, m], rows sum to 1). Row r
+    integrates over [tau_r - E/2, tau_r + E/2], tau_r = (r / (H - 1) - 0.5) * R. Without
+    a rolling shutter the m samples are the midpoints of m equal slots of the exposure.
+    With one, they are spread evenly over readout + exposure; each stands for a slot of
+    their spacing delta, and a row's weight on it is the overlap of that slot with the
+    row's interval (widened to one slot when E < delta, so each row blends the nearest
+    samples). m = 1 is one image at the frame time (no motion to resolve).
+    """
+    E, R, m = float(exposure_s), float(readout_s), max(int(m), 1)
+    if m == 1:
+        return np.zeros(1), np.ones((height, 1))
+    if R <= 0:
+        taus = -E / 2 + (np.arange(m) + 0.5) * E / m
+        return taus, np.full((height, m), 1.0 / m)
+    taus = np.linspace(-(R + E) / 2, (R + E) / 2, m)
     delta = taus[1] - taus[0]
     e_eff = max(E, delta)
     tau_r = (np.arange(height) / max(height - 1, 1) - 0.5) * R
@@ -111,6 +141,145 @@ def exposure_sampling(height: int, exposure_s: float, readout_s: float, blur_sam
     hi = np.minimum(taus[None, :] + delta / 2, tau_r[:, None] + e_eff / 2)
     w = np.clip(hi - lo, 0.0, None)
     return taus, w / w.sum(axis=1, keepdims=True)
+
+
+def exposure_sampling(height: int, exposure_s: float, readout_s: float, blur_samples: int = 5,
+                      strips: int = 9) -> tuple[np.ndarray, np.ndarray]:
+    """Times and row weights at the knobs' full count (:func:`exposure_count`), see
+    :func:`exposure_weights`."""
+    return exposure_weights(height, exposure_s, readout_s,
+                            exposure_count(exposure_s, readout_s, blur_samples, strips))
+
+
+def adaptive_count(path_px: float, max_step_px: float, cap: int, rolling: bool) -> int:
+    """Samples needed so that consecutive ones are at most ``max_step_px`` apart along a
+    motion of ``path_px`` pixels over the sampled window (cap: the knobs' count)."""
+    if max_step_px <= 0 or not np.isfinite(path_px):
+        return cap
+    if path_px < _STILL_PX:  # a still camera: the image at the frame time is the exposure
+        return 1
+    n = int(math.ceil(path_px / max_step_px - 1e-9))
+    need = n + 1 if rolling else n  # linspace points vs slot midpoints
+    return int(min(cap, max(need, 2)))  # even sub-pixel motion softens edges: at least 2
+
+
+class ExposureSource:
+    """Where the exposure's time samples come from; the default renders each one.
+
+    ``motion_px(t, lo, hi)``: the longest image-space path (pixels) of any pixel between
+    times t + lo and t + hi (inf: unknown, so no adaptive sampling).
+    ``linear_images(t, taus, lin0)``: linear-light images [H, W, 3] float32 at t + tau
+    (``lin0`` is the frame's own image at t, reused for tau = 0).
+    """
+
+    def __init__(self, render_at: Callable[[float], np.ndarray]):
+        self.render_at = render_at
+
+    def motion_px(self, t: float, lo: float, hi: float) -> float:
+        return math.inf
+
+    def linear_images(self, t: float, taus: np.ndarray, lin0: np.ndarray) -> list[np.ndarray]:
+        return [lin0 if abs(tau) < 1e-12 else to_linear(self.render_at(t + tau)) for tau in taus]
+
+
+_FAR_M = 1.0e4  # depth given to pixels with no hit (background): they move with rotation only
+
+
+def pixel_rays(K: CameraIntrinsics) -> np.ndarray:
+    """float64 [H, W, 3]: (x/z, y/z, 1) of each pixel centre (OpenCV camera)."""
+    v, u = np.mgrid[0:K.height, 0:K.width].astype(np.float64)
+    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+
+
+def _project(K: CameraIntrinsics, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    z = X[..., 2]
+    ok = z > 1e-6
+    zs = np.where(ok, z, 1.0)
+    return K.fx * X[..., 0] / zs + K.cx, K.fy * X[..., 1] / zs + K.cy, ok
+
+
+def warp_maps(rays: np.ndarray, depth: np.ndarray, K: CameraIntrinsics,
+              T_ref_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cv2.remap maps that make the image of a camera at pose T_ref_cam (the new camera in
+    the reference camera's frame, [4, 4]) from the reference image.
+
+    rays [H, W, 3] (:func:`pixel_rays`), depth [H, W] z-depth (m, 0 = no hit) of the
+    reference. Backward warp: pixel p of the new image is taken to see the point at the
+    reference's depth *at p* (exact for pure rotation; for translation, exact up to how
+    much the depth changes across the image motion, i.e. wrong only in a band of that
+    width at depth edges). Returns (map_x, map_y) float32 [H, W] reference pixel coords.
+    """
+    d = np.where(depth > 0, depth, _FAR_M).astype(np.float64)
+    R, t = T_ref_cam[:3, :3], T_ref_cam[:3, 3]
+    X = (rays * d[..., None]) @ R.T + t
+    u, v, ok = _project(K, X)
+    if not ok.all():
+        u = np.where(ok, u, rays[..., 0] * K.fx + K.cx)
+        v = np.where(ok, v, rays[..., 1] * K.fy + K.cy)
+    return u.astype(np.float32), v.astype(np.float32)
+
+
+class PoseDepthSource(ExposureSource):
+    """Exposure time samples from the true camera motion and the ground-truth depth.
+
+    pose_at(times [n]) -> T_world_cam [n, 4, 4] (times in mission seconds); nominal(t) ->
+    (depth [H, W], T_world_cam [4, 4]) of the frame's ideal render at t (the frame being
+    processed is passed in ``known`` so it is not rendered twice). method "warp" reprojects
+    the frame's own image (:func:`warp_maps`, bilinear, borders replicated: at most the
+    image motion wide); "render" renders every sample through ``render_at``.
+    ``motion_px`` follows the frame's depth-map points (every 4th pixel) through 5 poses
+    across the window and returns the longest path: translation parallax and rotation both
+    count, and so does back-and-forth shake inside the window.
+    """
+
+    def __init__(self, K: CameraIntrinsics, render_at: Callable[[float], np.ndarray],
+                 pose_at: Callable[[np.ndarray], np.ndarray],
+                 nominal: Callable[[float], tuple[np.ndarray, np.ndarray]], method: str = "warp",
+                 known: dict[float, tuple[np.ndarray, np.ndarray]] | None = None,
+                 rays: np.ndarray | None = None):
+        super().__init__(render_at)
+        self.K, self.pose_at, self._nominal, self.method = K, pose_at, nominal, method
+        self._known = dict(known or {})
+        self.rays = pixel_rays(K) if rays is None else rays
+
+    def nominal(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        if t not in self._known:
+            self._known[t] = self._nominal(t)
+        return self._known[t]
+
+    def motion_px(self, t: float, lo: float, hi: float) -> float:
+        depth, T0 = self.nominal(t)
+        d = depth[::4, ::4]
+        d = np.where(d > 0, d, _FAR_M)
+        X0 = self.rays[::4, ::4] * d[..., None]
+        Xw = X0 @ T0[:3, :3].T + T0[:3, 3]
+        Ts = self.pose_at(t + np.linspace(lo, hi, 5))
+        path = np.zeros(d.shape)
+        prev = None
+        for T in Ts:
+            Xs = (Xw - T[:3, 3]) @ T[:3, :3]  # world -> camera: R^T (X - p)
+            u, v, ok = _project(self.K, Xs)
+            if prev is not None:
+                step = np.hypot(u - prev[0], v - prev[1])
+                path += np.where(ok & prev[2], step, 0.0)
+            prev = (u, v, ok)
+        return float(path.max())
+
+    def linear_images(self, t: float, taus: np.ndarray, lin0: np.ndarray) -> list[np.ndarray]:
+        if self.method == "render":
+            return super().linear_images(t, taus, lin0)
+        import cv2
+
+        depth, T0 = self.nominal(t)
+        T0_inv = np.linalg.inv(T0)
+        out = []
+        for tau, T in zip(taus, self.pose_at(t + np.asarray(taus, float))):
+            if abs(tau) < 1e-12:
+                out.append(lin0)
+                continue
+            mx, my = warp_maps(self.rays, depth, self.K, T0_inv @ T)
+            out.append(cv2.remap(lin0, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+        return out
 
 
 class CameraPipeline:
@@ -129,14 +298,16 @@ class CameraPipeline:
         W, H = intrinsics.width, intrinsics.height
         self._vignette = (vignetting_map(W, H, effects.vignetting.strength, intrinsics.cx, intrinsics.cy)[..., None]
                           if effects.vignetting else None)
-        E = effects.motion_blur.exposure_s if effects.motion_blur else 0.0
-        R = effects.rolling_shutter.readout_s if effects.rolling_shutter else 0.0
-        if E > 0 or R > 0:
-            self._taus, self._weights = exposure_sampling(
-                H, E, R, effects.motion_blur.samples if effects.motion_blur else 1,
-                effects.rolling_shutter.strips if effects.rolling_shutter else 9)
-        else:
-            self._taus, self._weights = None, None
+        mb, rs = effects.motion_blur, effects.rolling_shutter
+        E = mb.exposure_s if mb else 0.0
+        R = rs.readout_s if rs else 0.0
+        self.readout_s = R
+        self._cap = exposure_count(E, R, mb.samples if mb else 1, rs.strips if rs else 9) if (E > 0 or R > 0) else 0
+        steps = [k.max_step_px for k in (mb, rs) if k is not None]
+        self.max_step_px = 0.0 if not steps or min(steps) <= 0 else float(min(steps))
+        self.method = "render" if any(k is not None and k.method == "render" for k in (mb, rs)) else "warp"
+        self._sampling: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # m -> (taus, weights)
+        self.last_samples = 0  # time samples of the last processed frame (for profiling)
         self.exposure_s = E
         self._linear = any(getattr(effects, k) is not None for k in
                            ("motion_blur", "rolling_shutter", "auto_exposure", "vignetting", "sensor_noise"))
@@ -217,28 +388,45 @@ class CameraPipeline:
         return self._meter[j]
 
     # ---------------------------------------------------------------- the image
-    def capture(self, k: int, t: float, rgb: np.ndarray,
-                render_at: Callable[[float], np.ndarray]) -> tuple[np.ndarray, dict]:
+    def capture(self, k: int, t: float, rgb: np.ndarray, render_at: Callable[[float], np.ndarray],
+                source: ExposureSource | None = None) -> tuple[np.ndarray, dict]:
         """Delivered image of frame k (uint8 [H, W, 3]) from its ideal render ``rgb`` at
         time t; ``render_at(t')`` renders the same camera's RGB at mission time t'.
-        Returns (image, info) with info: exposure_s, gain, illumination."""
+        ``source`` makes the exposure's time samples (default: :class:`ExposureSource`
+        over ``render_at``, one render each, no adaptive count). Returns (image, info)
+        with info: exposure_s, gain, illumination, samples (exposure time samples used)."""
+        source = source or ExposureSource(render_at)
         status = self.status(k)
         if status == "duplicate":
             src = k - 1
             while src > 0 and self.status(src) != "ok":
                 src -= 1
             if src not in self._cache:
-                self._cache[src] = self._process(src, src / self.fps, render_at(src / self.fps), render_at)[0]
+                self._cache[src] = self._process(src, src / self.fps, render_at(src / self.fps), render_at,
+                                                 source)[0]
             out, info = self._cache[src], {"duplicate_of": src}
         else:
-            out, info = self._process(k, t, rgb, render_at)
+            out, info = self._process(k, t, rgb, render_at, source)
         if status == "ok":
             self._cache = {j: v for j, v in self._cache.items() if j >= k - 8}
             self._cache[k] = out
         return out, info
 
-    def _process(self, k: int, t: float, rgb: np.ndarray,
-                 render_at: Callable[[float], np.ndarray]) -> tuple[np.ndarray, dict]:
+    def exposure_plan(self, t: float, source: ExposureSource) -> tuple[np.ndarray, np.ndarray]:
+        """(taus [m], row weights [H, m]) for the frame at t: the knobs' count, or fewer
+        when the source reports slow motion (adaptive sampling)."""
+        E = self.exposure_s
+        R = self.readout_s
+        m = self._cap
+        if self.max_step_px > 0 and m > 1:
+            half = (R + E) / 2 if R > 0 else E / 2
+            m = adaptive_count(source.motion_px(t, -half, half), self.max_step_px, m, R > 0)
+        if m not in self._sampling:
+            self._sampling[m] = exposure_weights(self.K.height, E, R, m)
+        return self._sampling[m]
+
+    def _process(self, k: int, t: float, rgb: np.ndarray, render_at: Callable[[float], np.ndarray],
+                 source: ExposureSource) -> tuple[np.ndarray, dict]:
         fx = self.fx
         lin_nominal = to_linear(rgb) if self._linear else None
         if lin_nominal is not None:
@@ -249,11 +437,16 @@ class CameraPipeline:
         if not self._linear:
             out = rgb
         else:
-            if self._taus is not None:
-                lin = np.zeros(rgb.shape, np.float32)
-                for j, tau in enumerate(self._taus):
-                    img = lin_nominal if abs(tau) < 1e-12 else to_linear(render_at(t + tau))
-                    lin += self._weights[:, j, None, None].astype(np.float32) * img
+            if self._cap:
+                taus, weights = self.exposure_plan(t, source)
+                info["samples"] = self.last_samples = len(taus)
+                if len(taus) == 1:
+                    lin = lin_nominal.copy()
+                else:
+                    lin = np.zeros(rgb.shape, np.float32)
+                    w32 = weights.astype(np.float32)
+                    for j, img in enumerate(source.linear_images(t, taus, lin_nominal)):
+                        lin += w32[:, j, None, None] * img
             else:
                 lin = lin_nominal.copy()
             lin *= np.float32(g * light)

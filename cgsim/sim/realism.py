@@ -31,16 +31,29 @@ G = 9.80665
 
 @dataclass(frozen=True, slots=True)
 class MotionBlur:
-    """Blur from the true motion during the exposure: the mean (in linear light) of
-    ``samples`` renders spread evenly over ``exposure_s`` seconds centred on the frame time."""
+    """Blur from the true motion during the exposure: the mean (in linear light) of images
+    at times spread evenly over ``exposure_s`` seconds centred on the frame time.
+
+    samples: the most time samples per frame. max_step_px: adaptive sampling, the count is
+    chosen per frame from the true motion (poses and ground-truth depth) so that no pixel
+    moves more than this between consecutive samples (0: always ``samples``); a still
+    camera takes one. method: how a time sample's image is made, "render" (one more render
+    per sample: correct parallax and occlusion, about 10 ms each at 160x120) or "warp" (the
+    frame's own render reprojected through its ground-truth depth: ~1 ms a sample, but its
+    bilinear resampling smooths about as much as a phone's blur does at these motions, see
+    docs/realism.md; use it for long exposures / fast motion where renders would be many).
+    """
 
     exposure_s: float = 0.015
-    samples: int = 5
+    samples: int = 16
+    max_step_px: float = 0.5
+    method: str = "render"
 
     def __post_init__(self):
         _positive("MotionBlur.exposure_s", self.exposure_s)
         if int(self.samples) < 2:
             raise ValueError(f"MotionBlur.samples: need >= 2 renders, got {self.samples}")
+        _sampling_checks("MotionBlur", self.max_step_px, self.method)
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,15 +99,20 @@ class Vignetting:
 class RollingShutter:
     """Rows are read out top to bottom over ``readout_s``; row r is exposed around
     t + (r / (H - 1) - 0.5) * readout_s (the centre row at the frame time). Without motion
-    blur, ``strips`` renders are spread over the readout (each row blends the two nearest)."""
+    blur, up to ``strips`` images are spread over the readout (each row blends the two
+    nearest). ``max_step_px`` and ``method`` as for :class:`MotionBlur` (with both knobs on,
+    the smaller step wins and "render" wins over "warp")."""
 
     readout_s: float = 0.025
     strips: int = 9
+    max_step_px: float = 0.5
+    method: str = "render"
 
     def __post_init__(self):
         _positive("RollingShutter.readout_s", self.readout_s)
         if int(self.strips) < 2:
             raise ValueError(f"RollingShutter.strips: need >= 2, got {self.strips}")
+        _sampling_checks("RollingShutter", self.max_step_px, self.method)
 
 
 @dataclass(frozen=True, slots=True)
@@ -276,6 +294,16 @@ IMU_KNOBS: dict[str, type] = {"scale_misalignment": ScaleMisalignment, "turn_on_
                               "bias_drift": BiasDrift, "saturation": Saturation, "sample_drops": SampleDrops}
 
 
+EXPOSURE_METHODS = ("warp", "render")
+
+
+def _sampling_checks(knob: str, max_step_px: float, method: str) -> None:
+    if not max_step_px >= 0:
+        raise ValueError(f"{knob}.max_step_px: must be >= 0 (0: no adaptive sampling), got {max_step_px}")
+    if method not in EXPOSURE_METHODS:
+        raise ValueError(f"{knob}.method: must be one of {EXPOSURE_METHODS}, got {method!r}")
+
+
 def _positive(name: str, v: float) -> None:
     if not v > 0:
         raise ValueError(f"{name}: must be > 0, got {v}")
@@ -336,7 +364,7 @@ PRESETS: dict[str, Preset] = {
         "a consumer phone: 15 ms exposure, auto-exposure, vignetting, 25 ms rolling shutter, small-pixel "
         "noise, JPEG 90, rare drops; BMI160-class IMU errors",
         CameraEffects(
-            motion_blur=MotionBlur(exposure_s=0.015, samples=5),
+            motion_blur=MotionBlur(exposure_s=0.015, samples=16),
             auto_exposure=AutoExposure(target=0.18, time_constant_s=0.4, gain_range=(0.5, 8.0),
                                        step_rate_hz=0.03, step_stops=0.5),
             vignetting=Vignetting(strength=0.25),
@@ -359,7 +387,7 @@ PRESETS: dict[str, Preset] = {
         "a bad day: 40 ms exposure, strong AE swings, heavy noise, JPEG 60, 5 % drops, a slow rolling "
         "shutter, low IMU ranges that saturate in turns, 1 % scale errors, strong drift",
         CameraEffects(
-            motion_blur=MotionBlur(exposure_s=0.04, samples=7),
+            motion_blur=MotionBlur(exposure_s=0.04, samples=32),
             auto_exposure=AutoExposure(target=0.18, time_constant_s=1.0, gain_range=(0.25, 16.0),
                                        step_rate_hz=0.2, step_stops=1.5),
             vignetting=Vignetting(strength=0.5),
@@ -382,14 +410,31 @@ PRESETS: dict[str, Preset] = {
 
 
 def list_presets() -> list[str]:
+    """The named presets: clean, phone, harsh."""
     return list(PRESETS)
 
 
+def knob_preset_names() -> list[str]:
+    """``camera.<knob>`` and ``imu.<knob>``: presets with one knob alone at its harsh strength
+    (what ``cgsim ablate MISSION --what realism`` sweeps; valid wherever a preset name is)."""
+    return [f"camera.{k}" for k in CAMERA_KNOBS] + [f"imu.{k}" for k in IMU_KNOBS]
+
+
 def get_preset(name: str) -> Preset:
-    """The preset called ``name``; KeyError naming it and the known presets otherwise."""
-    if name not in PRESETS:
-        raise KeyError(f"unknown realism preset {name!r}; known: {list(PRESETS)}")
-    return PRESETS[name]
+    """The preset called ``name`` (:func:`list_presets` or :func:`knob_preset_names`);
+    KeyError naming it and the known presets otherwise."""
+    if name in PRESETS:
+        return PRESETS[name]
+    kind, _, knob = str(name).partition(".")
+    harsh = PRESETS["harsh"]
+    if kind == "camera" and knob in CAMERA_KNOBS:
+        return Preset(name, f"camera {knob} alone at its harsh strength",
+                      CameraEffects(**{knob: getattr(harsh.camera, knob)}), ImuEffects())
+    if kind == "imu" and knob in IMU_KNOBS:
+        return Preset(name, f"IMU {knob} alone at its harsh strength",
+                      CameraEffects(), ImuEffects(**{knob: getattr(harsh.imu, knob)}))
+    raise KeyError(f"unknown realism preset {name!r}; known: {list(PRESETS)} or one knob alone: "
+                   f"{knob_preset_names()}")
 
 
 def resolve_effects(config) -> tuple[CameraEffects, ImuEffects]:
@@ -455,6 +500,7 @@ class RealismRuntime:
                         for i in range(n_agents)] if self.camera_effects else None)
         self.imu = ([ImuEffectsModel(self.imu_effects, config.imu_rate_hz, config.seed, i)
                      for i in range(n_agents)] if self.imu_effects else None)
+        self._rays = None  # pixel rays of the intrinsics (for the warp), made on first use
 
     @classmethod
     def maybe(cls, config, intrinsics, n_agents: int) -> "RealismRuntime | None":
@@ -487,6 +533,8 @@ class RealismRuntime:
         """
         from cgsim.types import Frame, GroundTruth, ImuSamples
 
+        from .camera_effects import PoseDepthSource
+
         t = float(world.frame_times[k])
         T = world.pose(agent, t)
         rgb, depth = world.renderer.render(agent, T)
@@ -500,11 +548,26 @@ class RealismRuntime:
         if cam is not None:
             t_end = float(world.trajectories[agent].t_end - world.trajectories[agent].t_start)
 
-            def render_at(tq: float):
-                tq = min(max(float(tq), 0.0), t_end)
-                return _render_rgb(world.renderer, agent, world.pose(agent, tq))
+            def clamp(tq):
+                return np.clip(np.asarray(tq, dtype=np.float64), 0.0, t_end)
 
-            rgb, info = cam.capture(k, t, rgb, render_at)
+            def render_at(tq: float):
+                return _render_rgb(world.renderer, agent, world.pose(agent, float(clamp(tq))))
+
+            def pose_at(times):
+                return np.asarray(world.pose(agent, clamp(times))).reshape(-1, 4, 4)
+
+            def nominal(tq: float):
+                Tq = world.pose(agent, float(clamp(tq)))
+                return world.renderer.render(agent, Tq)[1], Tq
+
+            if self._rays is None:
+                from .camera_effects import pixel_rays
+
+                self._rays = pixel_rays(world.intrinsics)
+            source = PoseDepthSource(world.intrinsics, render_at, pose_at, nominal, method=cam.method,
+                                     known={t: (depth, T)}, rays=self._rays)
+            rgb, info = cam.capture(k, t, rgb, render_at, source)
             extra.update(info)
             t_stamp = cam.stamp(t)
         return (Frame(index=k, t=t_stamp, rgb=rgb, imu=imu),

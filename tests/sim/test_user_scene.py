@@ -205,3 +205,32 @@ def test_glb_is_read_y_up(files):
     scene = load_user_scene(files / "room.glb")
     assert np.allclose(scene.bounds, (-0.1, -0.1, -0.05, 4.1, 5.1, 2.55), atol=1e-5)
     check_navmap(scene)
+
+
+def test_more_bad_meshes_are_clear_errors(tmp_path):
+    (tmp_path / "cut.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
+    with pytest.raises(MeshSceneError, match=r"cut.ply: could not read the mesh"):
+        load_user_scene(tmp_path / "cut.ply")
+    (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
+    with pytest.raises(MeshSceneError, match=r"points.obj: the file holds no triangles"):
+        load_user_scene(tmp_path / "points.obj")
+    (tmp_path / "nomtl.obj").write_text("mtllib gone.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl m\nf 1 2 3\n")
+    with pytest.raises(MeshSceneError, match=r"missing texture/material file\(s\): .*gone.mtl"):
+        load_user_scene(tmp_path / "nomtl.obj")
+
+
+def test_a_mission_names_a_user_scene_file(files, tmp_path):
+    """A mission's ``scene`` may be a mesh/MJCF path, relative to the mission file."""
+    import shutil
+
+    from cgsim.mission import load_mission
+    from cgsim.mission.spec import MissionError
+
+    shutil.copy(files / "room.ply", tmp_path / "room.ply")
+    text = "name: mine\nscene: {scene}\nduration_s: 1.0\nagents:\n  - {{name: agent_0, profile: room-tour}}\n"
+    (tmp_path / "m.yaml").write_text(text.format(scene="room.ply"))
+    spec = load_mission(str(tmp_path / "m.yaml"))
+    assert spec.scene == str(tmp_path / "room.ply")
+    (tmp_path / "bad.yaml").write_text(text.format(scene="gone.obj"))
+    with pytest.raises(MissionError, match="gone.obj"):
+        load_mission(str(tmp_path / "bad.yaml"))
