@@ -13,7 +13,7 @@ encodings); a cosine similarity above ``threshold`` switches keyframe sampling t
 (s, k) for ``hold_frames`` frames, and one above ``strong_threshold`` also forces a keyframe.
 The agent loop applies the advice through the keyframer hooks::
 
-    dk = DynamicKeyframing(get_encoder("vlad"), threshold=0.5)
+    dk = DynamicKeyframing(get_encoder("vlad"))
     for frame in seq.frames():
         apply_advice(agent, dk.on_frame(frame.rgb))
         agent.process(frame)
@@ -55,7 +55,7 @@ from cgsim.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["CollabClient", "ClientState", "make_agent_endpoint", "DynamicKeyframing", "KeyframeAdvice",
+__all__ = ["DEFAULT_MATCH_THRESHOLD", "DEFAULT_STRONG_THRESHOLD", "CollabClient", "ClientState", "make_agent_endpoint", "DynamicKeyframing", "KeyframeAdvice",
            "apply_advice", "build_submap_message", "pose_to_wire", "run_collab_agent"]
 
 
@@ -313,25 +313,34 @@ class KeyframeAdvice:
     score: float = float("nan")
 
 
+# Operating point of the default VLAD v3 encoder (docs/place_recognition.md): cosine 0.20 is
+# precision 0.87 / recall 0.59 on the held-out design apartments, 0.30 is P* >= 0.97. The
+# whitened v3 similarities sit lower than v2's, so v2's 0.5 would almost never fire.
+DEFAULT_MATCH_THRESHOLD = 0.20
+DEFAULT_STRONG_THRESHOLD = 0.30
+
+
 class DynamicKeyframing:
     """Densify keyframes where another agent has been (module docstring).
 
     encoder: has ``encode(rgb) -> [D] float32`` (cgsim.models.encoder). threshold: cosine
-    similarity that counts as overlap; strong_threshold: forces a keyframe (default halfway
-    between threshold and 1). base / dense: (s, k) outside / inside overlap regions (paper
+    similarity that counts as overlap; strong_threshold: forces a keyframe (None: the larger
+    of DEFAULT_STRONG_THRESHOLD and threshold + 0.1 (1 - threshold)). base / dense: (s, k) outside / inside overlap regions (paper
     defaults 2, 5; dense 1, 2). hold_frames: frames the dense setting lasts after the last
     match. history: own recent frame encodings kept for matching new remote encodings.
     encode_every: encode one frame in this many (the encoder is the costly part).
     force_cooldown: frames between two forced keyframes.
     """
 
-    def __init__(self, encoder, threshold: float = 0.5, *, strong_threshold: float | None = None,
+    def __init__(self, encoder, threshold: float = DEFAULT_MATCH_THRESHOLD, *,
+                 strong_threshold: float | None = None,
                  base: tuple[int, int] = (2, 5), dense: tuple[int, int] = (1, 2), hold_frames: int = 30,
                  history: int = 32, encode_every: int = 1, force_cooldown: int | None = None,
                  max_remote: int = 100_000) -> None:
         if not -1.0 <= threshold <= 1.0:
             raise ValueError(f"threshold: expected a cosine similarity in [-1, 1], got {threshold}")
-        strong = threshold + 0.5 * (1.0 - threshold) if strong_threshold is None else float(strong_threshold)
+        strong = (max(DEFAULT_STRONG_THRESHOLD, threshold + 0.1 * (1.0 - threshold))
+                  if strong_threshold is None else float(strong_threshold))
         if strong < threshold:
             raise ValueError(f"strong_threshold {strong} must be >= threshold {threshold}")
         for name, (s, k) in (("base", base), ("dense", dense)):
@@ -461,7 +470,7 @@ def build_submap_message(agent_id: int, submap_id: int, intrinsics: CameraIntrin
 
 def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str | Path | None = None, *,
                      config=None, depth_model: str = "simulated", encoder: str = "vlad",
-                     match_threshold: float = 0.8, max_frames: int | None = None, submap_id: int = 0,
+                     match_threshold: float = DEFAULT_MATCH_THRESHOLD, max_frames: int | None = None, submap_id: int = 0,
                      upload_timeout_s: float = 120.0, progress: bool = False) -> dict:
     """One SLAM agent on a dataset folder, collaborating through ``client`` (this sends the Init,
     with the dataset's intrinsics). Per frame: dynamic-keyframing advice -> SlamAgent.process -> the new

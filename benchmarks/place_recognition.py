@@ -10,8 +10,14 @@ the symmetric covisibility (mean of both directions, ``place_recognition.covisib
 with 5 % / 10 cm depth agreement); a pair is covisible when it is >= 0.3. Reported:
 precision at recall 0.6 (target >= 0.95), the same with the ambiguous band 0.05-0.3
 left out, average precision, top-1 precision (each keyframe's best match among the other
-agents' keyframes is covisible), bytes per encoding (float16), encode time per frame at
-160x120 and 320x240 (median and IQR over frames, this machine).
+agents' keyframes is covisible), bytes per encoding (float16) and per KeyframeEncoding
+payload (float16 / int8), encode time per frame at 160x120 and 320x240 (median and IQR over
+frames, this machine). Ground-truth checks: the false positives at the recall-0.6
+threshold by covisibility band, and precision at recall 0.6 under other definitions
+(both directions >= 0.3; only the band 0.1-0.3 left out).
+
+The tuning scenes apartment-4 ... -7 use ``--scene apartment-4`` etc.; the learned
+whitening is trained on other scenes (cgsim.models.train_codebook.LW_SCENES).
 """
 
 from __future__ import annotations
@@ -40,26 +46,21 @@ AMBIGUOUS = (0.05, 0.3)
 
 
 def render_sequence(scene_name: str, profiles: list[str], duration: float, kf_dt: float, seed: int):
-    """rgb [N, 240, 320, 3], depth [N, 240, 320], T_world_cam [N, 4, 4], agent [N], K [3, 3]."""
-    from cgsim.sim import profiles as prof
-    from cgsim.sim.renderer import SceneRenderer
-    from cgsim.sim.scenes import load_scene
-    from cgsim.types import CameraIntrinsics
+    """rgb [N, 240, 320, 3], depth, T_world_cam [N, 4, 4], agent [N], K [3, 3], pairs [M, 2], cov [M].
 
-    K = CameraIntrinsics.from_fov(320, 240, 60.0)
-    scene = load_scene(scene_name)
-    trajs = prof.plan_agents(list(profiles), scene.navmap(), duration + 0.5, np.random.default_rng(seed))
-    ts = np.arange(0.0, duration, kf_dt)
-    rgb, depth, poses, agent = [], [], [], []
-    with SceneRenderer(scene.build_model(1, K), K, depth=True) as r:
-        for a, tr in enumerate(trajs):
-            for T in tr.pose(tr.t_start + ts):
-                c, d = r.render(0, T)
-                rgb.append(c)
-                depth.append(d)
-                poses.append(T)
-                agent.append(a)
-    return np.stack(rgb), np.stack(depth), np.stack(poses), np.array(agent), K.K
+    The same protocol the learned whitening is trained with (on other scenes):
+    :func:`cgsim.models.train_codebook.render_covisibility_sequence`, plus the directional
+    covisibilities (cov_ab, cov_ba) of every pair for the ground-truth checks.
+    """
+    from cgsim.models.train_codebook import render_covisibility_sequence
+
+    return render_covisibility_sequence(scene_name, profiles, duration, kf_dt, seed)
+
+
+def _precision_at(s, pos, keep=None, recall=0.6):
+    if keep is not None:
+        s, pos = s[keep], pos[keep]
+    return precision_at_recall(s, pos, recall)
 
 
 def main(argv=None) -> int:
@@ -79,12 +80,13 @@ def main(argv=None) -> int:
     kw = {"path": a.encoder_path} if a.encoder_path else {}
     enc = get_encoder(a.encoder, **kw)
     t0 = time.perf_counter()
-    rgb, depth, T, agent, K = render_sequence(a.scene, a.profiles, a.duration, a.kf_dt, a.seed)
+    rgb, depth, T, agent, K, pairs, cov = render_sequence(a.scene, a.profiles, a.duration, a.kf_dt, a.seed)
     t_render = time.perf_counter() - t0
     n = len(rgb)
-    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if agent[i] != agent[j]]
     t0 = time.perf_counter()
-    cov = np.array([covisibility_symmetric(T[i], depth[i], T[j], depth[j], K, stride=4) for i, j in pairs])
+    # directional covisibilities for the ground-truth checks (cov is their mean)
+    cov_min = np.array([covisibility_symmetric(T[i], depth[i], T[j], depth[j], K, mode="min", stride=4)
+                        for i, j in pairs])
     t_cov = time.perf_counter() - t0
     pos = cov >= COVISIBLE
     amb = (cov > AMBIGUOUS[0]) & (cov < AMBIGUOUS[1])
@@ -102,7 +104,21 @@ def main(argv=None) -> int:
         S = similarity_matrix(Zw, Zw)
         s = np.array([S[i, j] for i, j in pairs])
         p06, th06 = precision_at_recall(s, pos, 0.6)
-        p06c, _ = precision_at_recall(s[~amb], pos[~amb], 0.6)
+        p06c, th06c = precision_at_recall(s[~amb], pos[~amb], 0.6)
+        # where the false positives at the recall-0.6 threshold lie in covisibility
+        fp = (s >= th06) & ~pos
+        bands = [0.0, 1e-9, 0.01, 0.05, 0.1, 0.2, COVISIBLE]
+        fp_bands = {f"{lo:g}-{hi:g}" if lo else "0": int(np.sum(fp & (cov >= lo) & (cov < hi)) if lo else np.sum(fp & (cov < hi)))
+                    for lo, hi in zip(bands[:-1], bands[1:])}
+        # other ground-truth definitions: both directions >= 0.3 (min), ambiguous band 0.1-0.3 only
+        p06_min, _ = _precision_at(s, cov_min >= COVISIBLE)
+        p06_min_c, _ = _precision_at(s, cov_min >= COVISIBLE, ~((cov_min > AMBIGUOUS[0]) & (cov_min < COVISIBLE)))
+        p06_c10, _ = _precision_at(s, pos, ~((cov > 0.1) & (cov < COVISIBLE)))
+        # operating point for "ambiguous left out": precision >= 0.95 reached at which recall / threshold
+        pk, rk, tk = precision_recall(s[~amb], pos[~amb])
+        ok95 = pk >= 0.95
+        r95 = float(rk[ok95].max()) if ok95.any() else 0.0
+        t95 = float(tk[ok95][np.argmax(rk[ok95])]) if ok95.any() else float("nan")
         p, r, _ = precision_recall(s, pos)
         ap_ = float(np.sum(np.diff(np.r_[0.0, r]) * p))
         # top-1: each keyframe's best match among the other agents' keyframes
@@ -116,14 +132,25 @@ def main(argv=None) -> int:
         q = np.percentile(times, [25, 50, 75])
         results[res_name] = {
             "precision_at_recall_0.6": p06, "threshold_at_recall_0.6": th06,
-            "precision_at_recall_0.6_without_ambiguous": p06c, "average_precision": ap_,
+            "precision_at_recall_0.6_without_ambiguous": p06c, "threshold_at_recall_0.6_without_ambiguous": th06c,
+            "recall_at_precision_0.95_without_ambiguous": r95, "threshold_at_precision_0.95_without_ambiguous": t95,
+            "false_positives_at_recall_0.6_by_covisibility": fp_bands,
+            "precision_at_recall_0.6_gt_min_both_directions": p06_min,
+            "precision_at_recall_0.6_gt_min_both_directions_without_ambiguous": p06_min_c,
+            "precision_at_recall_0.6_ambiguous_0.1_0.3_left_out": p06_c10,
+            "average_precision": ap_,
             "top1_precision": top1, "encode_ms_median": float(q[1]), "encode_ms_iqr": [float(q[0]), float(q[2])],
         }
+    from cgsim.comms.messages import KeyframeEncoding
+
+    wire = {q: len(KeyframeEncoding(0, 0, 0.0, Z[0], q).encode()) for q in ("float16", "int8")}
     out = {
         "encoder": enc.name, "dim": int(enc.dim), "bytes_per_encoding": int(len(encoding_to_bytes(Z[0]))),
+        "keyframe_encoding_payload_bytes": wire,
         "scene": a.scene, "profiles": a.profiles, "duration_s": a.duration, "kf_dt_s": a.kf_dt, "seed": a.seed,
         "keyframes": int(n), "pairs": len(pairs), "covisible_pairs": int(pos.sum()), "ambiguous_pairs": int(amb.sum()),
         "covisible_threshold": COVISIBLE, "covisibility": "mean of both directions, 5 %/10 cm depth agreement",
+        "covisible_pairs_min_both_directions": int((cov_min >= COVISIBLE).sum()),
         "results": results, "render_s": t_render, "covisibility_s": t_cov,
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": __import__("os").cpu_count()},
@@ -133,11 +160,20 @@ def main(argv=None) -> int:
     print(f"place recognition, {a.scene}, agents {a.profiles}, {n} keyframes, {len(pairs)} cross-agent pairs "
           f"({pos.sum()} covisible >= {COVISIBLE}, {amb.sum()} ambiguous)")
     print(f"encoder {enc.name}: dim {enc.dim}, {out['bytes_per_encoding']} bytes/encoding (float16)")
+    print(f"KeyframeEncoding payload: {wire['float16']} B (float16), {wire['int8']} B (int8)")
     print(f"{'input':>8} | {'P@R0.6':>7} | {'P@R0.6 no-amb':>13} | {'AP':>6} | {'top-1':>6} | {'ms/frame (IQR)':>18}")
     for k, v in results.items():
         print(f"{k:>8} | {v['precision_at_recall_0.6']:7.3f} | {v['precision_at_recall_0.6_without_ambiguous']:13.3f} | "
               f"{v['average_precision']:6.3f} | {v['top1_precision']:6.3f} | "
               f"{v['encode_ms_median']:6.1f} ({v['encode_ms_iqr'][0]:.1f}-{v['encode_ms_iqr'][1]:.1f})")
+    v = results["160x120"]
+    print(f"160x120: threshold at R0.6 {v['threshold_at_recall_0.6']:.3f} (no-amb {v['threshold_at_recall_0.6_without_ambiguous']:.3f}); "
+          f"no-amb recall at P0.95 {v['recall_at_precision_0.95_without_ambiguous']:.3f} (threshold "
+          f"{v['threshold_at_precision_0.95_without_ambiguous']:.3f})")
+    print(f"false positives at R0.6 by covisibility: {v['false_positives_at_recall_0.6_by_covisibility']}")
+    print(f"P@R0.6 with GT min(both directions) >= 0.3: {v['precision_at_recall_0.6_gt_min_both_directions']:.3f} "
+          f"(band 0.05-0.3 left out: {v['precision_at_recall_0.6_gt_min_both_directions_without_ambiguous']:.3f}); "
+          f"mean-GT with only 0.1-0.3 left out: {v['precision_at_recall_0.6_ambiguous_0.1_0.3_left_out']:.3f}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(out, indent=2))

@@ -17,7 +17,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="YAML file overriding SLAM parameters (see docs/slam.md)")
     p.add_argument("--depth-model", default="simulated")
     p.add_argument("--encoder", default="vlad", help="keyframe encoder (cgsim.models.encoder)")
-    p.add_argument("--match-threshold", type=float, default=0.8, help="cosine similarity that densifies keyframes")
+    p.add_argument("--match-threshold", type=float, default=0.2,
+                   help="cosine similarity that densifies keyframes (the default encoder's operating point)")
     p.add_argument("--max-frames", type=int, default=None)
     p.add_argument("--upload-timeout", type=float, default=120.0, help="seconds to wait for the submap upload")
 

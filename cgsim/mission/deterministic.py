@@ -218,7 +218,7 @@ class AgentLoop:
     """
 
     def __init__(self, name: str, agent_id: int, slam_config, intrinsics, T_cam_imu, depth_model, encoder,
-                 client=None, *, dynamic: bool = True, match_threshold: float = 0.5, encode_every: int = 1) -> None:
+                 client=None, *, dynamic: bool = True, match_threshold: float = 0.2, encode_every: int = 1) -> None:
         from agents.agent import SlamAgent
         from agents.collab_client import DynamicKeyframing
 

@@ -135,8 +135,9 @@ class CollabSpec:
 
     dynamic_keyframing: bool = True
     """Densify keyframes where another agent's encodings match (paper sec. 3.3)."""
-    match_threshold: float = 0.5
-    """Cosine similarity that counts as overlap for dynamic keyframing."""
+    match_threshold: float = 0.2
+    """Cosine similarity that counts as overlap for dynamic keyframing (the default VLAD v3
+    encoder's operating point, agents.collab_client.DEFAULT_MATCH_THRESHOLD)."""
     encode_every: int = 1
     """Encode one frame in this many for dynamic keyframing (the encoder is the costly part)."""
     upload_deadline_s: float = 600.0

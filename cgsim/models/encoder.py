@@ -6,14 +6,16 @@ high cosine similarity between an incoming encoding and one of the agent's own k
 signals overlap. Matching utilities and ground truth live in
 :mod:`cgsim.models.place_recognition`.
 
-- ``vlad`` (default, no download): dense RootSIFT -> VLAD (k-means codebook, power and
-  intra-normalisation) -> PCA-whitening to 128 dims, from the small artifact shipped in
-  ``cgsim/models/data/vlad_codebook.npz`` (:mod:`cgsim.models.encoder_vlad`).
+- ``vlad`` (default, no download): dense RootSIFT + Lab chroma -> VLAD (k-means codebook,
+  power and intra-normalisation) + an HSV colour-layout block -> learned discriminative
+  whitening (fitted on covisibility-labelled renders of training scenes), 976 dims, from the
+  artifact shipped in ``cgsim/models/data/vlad_codebook.npz`` (:mod:`cgsim.models.encoder_vlad`).
 - ``netvlad``: the paper's NetVLAD (VGG16 conv5 + NetVLAD layer, optional WPCA) loaded from
   a local ``.pth``/``.pth.tar`` file; never downloaded (:mod:`cgsim.models.encoder_netvlad`).
 
-Encodings travel as float16 (:func:`encoding_to_bytes`): 256 bytes for ``vlad``, 64 KiB
-for the full 32768-dim NetVLAD (the paper's 65 KB).
+Encodings travel as float16 (:func:`encoding_to_bytes`): 1952 bytes for ``vlad`` (the
+``KeyframeEncoding`` message can also carry them as int8: 976 bytes + a 4-byte scale, with
+no measurable precision loss), 64 KiB for the full 32768-dim NetVLAD (the paper's 65 KB).
 
 Usage::
 

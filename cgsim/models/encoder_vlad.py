@@ -1,4 +1,4 @@
-"""The default keyframe encoder: dense RootSIFT + VLAD + PCA-whitening (no network, no download).
+"""The default keyframe encoder: dense RootSIFT + VLAD + colour layout + learned whitening (no download).
 
 Pipeline for one image (every constant below comes from the artifact, so training and use
 cannot disagree):
@@ -21,7 +21,16 @@ cannot disagree):
 6. a colour-layout block appended: per cell of a ``hist_grid`` split of the image, a
    histogram of HSV hue x saturation (``hist_bins[0]`` squared bins) and value
    (``hist_bins[1]`` bins), square-rooted and L2-normalised per cell, minus the training
-   mean (``hist_mean``), times ``hist_weight``; then a global L2.
+   mean (``hist_mean``), times ``hist_weight``; then a global L2;
+7. learned discriminative whitening of that vector (version 3; ``post_proj`` with rows):
+   ``y = post_proj @ (x - post_mean)``, then L2. The projection is fitted on pairs of
+   keyframes of *training* scenes labelled by ground-truth covisibility (Radenovic, Tolias &
+   Chum, "Fine-tuning CNN image retrieval with no human annotation", TPAMI 2018, section
+   "learned whitening"): whiten by the (shrunk) covariance of the differences of covisible
+   pairs, then rotate onto the principal axes of the whitened differences of non-covisible
+   pairs. It learns which directions of the hand-made descriptor vary between views of the
+   same place (down-weighted) and which separate places. ``post_proj`` with 0 rows: no
+   projection (version-2 artifacts are still read that way).
 
 The artifact is an ``.npz`` written by :mod:`cgsim.models.train_codebook`; see
 :data:`ARTIFACT_KEYS` for its contents.
@@ -37,11 +46,12 @@ import numpy as np
 
 from .encoder import EncoderArtifactError, check_rgb
 
-__all__ = ["VladEncoder", "DEFAULT_ARTIFACT", "ARTIFACT_KEYS", "ARTIFACT_VERSION",
+__all__ = ["VladEncoder", "DEFAULT_ARTIFACT", "ARTIFACT_KEYS", "ARTIFACT_VERSION", "READABLE_VERSIONS",
            "dense_rootsift", "local_descriptors", "vlad_aggregate", "color_layout", "load_artifact"]
 
 DEFAULT_ARTIFACT = Path(__file__).resolve().parent / "data" / "vlad_codebook.npz"
-ARTIFACT_VERSION = 2
+ARTIFACT_VERSION = 3
+READABLE_VERSIONS = (2, 3)   # version 2 = no learned-whitening stage
 LOCAL_RAW_DIM = 130   # RootSIFT (128) + Lab chroma (2)
 
 ARTIFACT_KEYS: dict[str, str] = {
@@ -62,8 +72,12 @@ ARTIFACT_KEYS: dict[str, str] = {
     "hist_bins": "int [2]: hue/saturation bins (each; hue x sat = bins^2 per cell), value bins",
     "hist_weight": "float: weight of the colour-layout block against the unit-norm VLAD block",
     "hist_mean": "float32 [cells * (hs_bins^2 + v_bins)]: mean colour-layout block of the training images",
+    "post_mean": "float32 [D0]: mean of the training encodings (D0 = VLAD block + colour block), version 3",
+    "post_proj": "int8 [P, D0]: learned-whitening rows, quantised (P = 0: none); version 3",
+    "post_scale": "float32 [P]: per-row scale of post_proj; version 3",
     "meta": "str: JSON training record (scenes, counts, seed)",
 }
+V3_KEYS = ("post_mean", "post_proj", "post_scale")
 
 
 def _triangle_kernel(bin_size: int) -> np.ndarray:
@@ -214,12 +228,20 @@ def load_artifact(path: str | Path) -> dict:
             art = {key: z[key] for key in z.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
         raise EncoderArtifactError(f"VLAD codebook {path} is not a readable .npz file: {e}") from e
-    missing = [key for key in ARTIFACT_KEYS if key not in art]
-    if missing:
-        raise EncoderArtifactError(f"VLAD codebook {path} lacks {missing}; expected keys {list(ARTIFACT_KEYS)}")
-    if int(art["version"]) != ARTIFACT_VERSION:
+    if "version" not in art or np.shape(art["version"]) != () or int(art["version"]) not in READABLE_VERSIONS:
+        v = int(art["version"]) if "version" in art and np.shape(art["version"]) == () else art.get("version")
         raise EncoderArtifactError(
-            f"VLAD codebook {path} has version {int(art['version'])}, this code reads {ARTIFACT_VERSION}")
+            f"VLAD codebook {path} has version {v}, this code reads {list(READABLE_VERSIONS)}")
+    version = int(art["version"])
+    need = [key for key in ARTIFACT_KEYS if version >= 3 or key not in V3_KEYS]
+    missing = [key for key in need if key not in art]
+    if missing:
+        raise EncoderArtifactError(f"VLAD codebook {path} lacks {missing}; expected keys {need}")
+    if version < 3:                       # no learned-whitening stage
+        d0 = (art["pca_proj"].shape[0] or art["pca_mean"].shape[0]) + art["hist_mean"].shape[0]
+        art["post_mean"] = np.zeros(d0, np.float32)
+        art["post_proj"] = np.zeros((0, d0), np.int8)
+        art["post_scale"] = np.zeros(0, np.float32)
     lm, lp, c = art["local_mean"], art["local_proj"], art["centers"]
     pm, pp = art["pca_mean"], art["pca_proj"]
     ok = (lm.shape == (LOCAL_RAW_DIM,) and lp.ndim == 2 and lp.shape[1] == LOCAL_RAW_DIM and c.ndim == 2
@@ -231,10 +253,16 @@ def load_artifact(path: str | Path) -> dict:
           and art["hist_mean"].shape == (int(np.prod(art["hist_grid"])) * (int(art["hist_bins"][0]) ** 2
                                                                               + int(art["hist_bins"][1])),)
           and art["work_size"].shape == (2,) and art["bin_sizes"].ndim == 1 and art["bin_sizes"].size > 0)
+    if ok:
+        d0 = (pp.shape[0] or pm.shape[0]) + art["hist_mean"].shape[0]
+        qp = art["post_proj"]
+        ok = (art["post_mean"].shape == (d0,) and qp.ndim == 2 and qp.shape[1] == d0
+              and 0 <= qp.shape[0] <= d0 and art["post_scale"].shape == (qp.shape[0],))
     if not ok:
         shapes = {key: tuple(np.shape(art[key])) for key in ARTIFACT_KEYS if key != "meta"}
         raise EncoderArtifactError(f"VLAD codebook {path} has inconsistent array shapes {shapes}")
-    for key in ("local_mean", "local_proj", "centers", "pca_mean", "pca_scale", "hist_mean", "hist_weight"):
+    for key in ("local_mean", "local_proj", "centers", "pca_mean", "pca_scale", "hist_mean", "hist_weight",
+                "post_mean", "post_scale"):
         if not np.all(np.isfinite(art[key])):
             raise EncoderArtifactError(f"VLAD codebook {path}: {key} contains NaN or inf")
     try:
@@ -245,7 +273,8 @@ def load_artifact(path: str | Path) -> dict:
 
 
 class VladEncoder:
-    """Dense RootSIFT + VLAD + PCA-whitening (module docstring); ``dim`` from the artifact.
+    """Dense RootSIFT + VLAD + colour layout + learned whitening (module docstring); ``dim``
+    from the artifact (976 for the shipped version-3 one; ``pre_dim``: before step 7).
 
     path: the artifact (default: the shipped ``cgsim/models/data/vlad_codebook.npz``).
     The artifact is read once, here; :meth:`encode` is pure numpy/OpenCV.
@@ -271,8 +300,12 @@ class VladEncoder:
         self.hist_bins = (int(art["hist_bins"][0]), int(art["hist_bins"][1]))
         self.hist_weight = float(art["hist_weight"])
         self._hist_mean = art["hist_mean"].astype(np.float32)
+        self._post_mean = art["post_mean"].astype(np.float32)
+        self._post_proj = art["post_proj"].astype(np.float32) * art["post_scale"].astype(np.float32)[:, None]
+        self.version = int(art["version"])
         vdim = int(self._pca_proj.shape[0]) or int(self._pca_mean.shape[0])
-        self.dim = vdim + int(self._hist_mean.shape[0])
+        self.pre_dim = vdim + int(self._hist_mean.shape[0])
+        self.dim = int(self._post_proj.shape[0]) or self.pre_dim
         self.k = int(self._centers.shape[0])
 
     def __repr__(self) -> str:
@@ -300,6 +333,16 @@ class VladEncoder:
 
     def encode(self, rgb: np.ndarray) -> np.ndarray:
         """rgb [H, W, 3] uint8 (any size; resized to ``work_size``) -> [dim] float32, unit norm."""
+        y = self.pre_encode(rgb)
+        if self._post_proj.shape[0]:
+            y = self._post_proj @ (y - self._post_mean)
+            n = float(np.linalg.norm(y))
+            y = y / n if n > 0 else y
+        return y.astype(np.float32)
+
+    def pre_encode(self, rgb: np.ndarray) -> np.ndarray:
+        """Steps 1-6 (VLAD block + colour block, unit norm) -> [pre_dim] float32: the input of
+        the learned whitening (what :mod:`cgsim.models.train_codebook` fits it on)."""
         rgb = self._work(rgb)
         v = self.raw_vlad(rgb)
         if self._pca_proj.shape[0]:

@@ -118,8 +118,76 @@ def _artifact():
 
 
 def test_shipped_artifact_is_small_and_complete():
-    assert DEFAULT_ARTIFACT.stat().st_size <= 200 * 1024
-    assert set(ARTIFACT_KEYS) <= set(_artifact())
+    # version 3 carries a full-rank int8 learned whitening (976 x 976): ~0.9 MiB compressed
+    assert DEFAULT_ARTIFACT.stat().st_size <= 1200 * 1024
+    art = _artifact()
+    assert set(ARTIFACT_KEYS) <= set(art)
+    assert int(art["version"]) == 3 and art["post_proj"].shape[0] > 0
+
+
+def test_version2_artifact_still_reads_without_whitening(tmp_path, enc):
+    art = _artifact()
+    for key in ("post_mean", "post_proj", "post_scale"):
+        art.pop(key, None)
+    art["version"] = np.int64(2)
+    p = tmp_path / "v2.npz"
+    np.savez(p, **art)
+    old = VladEncoder(p)
+    assert old.version == 2 and old.dim == old.pre_dim == enc.pre_dim
+    img = _scene_image(5)
+    np.testing.assert_array_equal(old.encode(img), enc.pre_encode(img))
+
+
+def test_learned_whitening_stage_applies_the_projection(tmp_path, enc):
+    """encode = L2(post_proj * post_scale @ (pre_encode - post_mean)), on an artifact with a known P."""
+    art = _artifact()
+    d0 = art["post_mean"].shape[0]
+    rng = np.random.default_rng(0)
+    q = rng.integers(-127, 128, (16, d0)).astype(np.int8)
+    art.update(post_proj=q, post_scale=np.full(16, 0.01, np.float32), post_mean=np.full(d0, 0.001, np.float32))
+    p = tmp_path / "p16.npz"
+    np.savez(p, **art)
+    e = VladEncoder(p)
+    assert e.dim == 16
+    img = _scene_image(6)
+    y = (q.astype(np.float32) * 0.01) @ (enc.pre_encode(img) - 0.001)
+    np.testing.assert_allclose(e.encode(img), y / np.linalg.norm(y), atol=1e-5)
+    art["post_scale"] = art["post_scale"][:-1]
+    np.savez(tmp_path / "bad_post.npz", **art)
+    with pytest.raises(EncoderArtifactError, match="bad_post.npz"):
+        VladEncoder(tmp_path / "bad_post.npz")
+
+
+def test_fit_learned_whitening_known_answer():
+    """Synthetic places: a nuisance direction varies a lot between views of one place, a
+    signal direction separates places. Learned whitening (shrink 0) makes the covariance of
+    matching differences the identity, keeps the rotation orthonormal, and ranks matching
+    pairs above non-matching ones where raw cosine does not."""
+    from cgsim.models.place_recognition import precision_at_recall
+    from cgsim.models.train_codebook import fit_learned_whitening
+
+    rng = np.random.default_rng(1)
+    D, places, views = 8, 40, 4
+    signal = np.array([1, 0, 0, 1, 1, 1, 1, 1], float)     # places differ along 6 directions
+    centre = rng.normal(0, 1, (places, D)) * signal[None] + np.array([0, 0, 3, 0, 0, 0, 0, 0])
+    X = np.repeat(centre, views, 0) + rng.normal(0, 0.1, (places * views, D))
+    X[:, 1] += rng.normal(0, 3.0, places * views)          # nuisance: large, within a place
+    label = np.repeat(np.arange(places), views)
+    pairs = np.array([(i, j) for i in range(len(X)) for j in range(i + 1, len(X))])
+    cov = (label[pairs[:, 0]] == label[pairs[:, 1]]).astype(float)
+    mu, P, info = fit_learned_whitening([X], [pairs], [cov], shrink=0.0)
+    assert P.shape == (D, D) and info["lw_matching_pairs"] == places * views * (views - 1) // 2
+    dp = X[pairs[cov > 0, 0]] - X[pairs[cov > 0, 1]]
+    Cs = dp.T @ dp / len(dp)
+    np.testing.assert_allclose(P @ Cs @ P.T, np.eye(D), atol=1e-6)
+    def l2(a):
+        return a / np.linalg.norm(a, axis=1, keepdims=True)
+    def score(Z):
+        Z = l2(Z)
+        return np.sum(Z[pairs[:, 0]] * Z[pairs[:, 1]], 1)
+    raw, _ = precision_at_recall(score(X), cov > 0, 0.6)
+    lw, _ = precision_at_recall(score((X - mu) @ P.T), cov > 0, 0.6)
+    assert raw < 0.5 and lw > 0.95, (raw, lw)
 
 
 def test_missing_artifact_names_the_file(tmp_path):
@@ -187,3 +255,20 @@ def test_color_layout_block_and_artifact_without_pca(tmp_path):
     np.savez(p, **art)
     with pytest.raises(EncoderArtifactError, match="hist.npz"):
         VladEncoder(p)
+
+
+@pytest.mark.slow
+def test_covisibility_sequence_labels_cross_agent_pairs():
+    """The labelled sequences the learned whitening is trained on (and the benchmark uses)."""
+    pytest.importorskip("cgsim.sim.scenes")
+    from cgsim.models.place_recognition import covisibility_symmetric
+    from cgsim.models.train_codebook import render_covisibility_sequence
+
+    rgb, depth, T, agent, K, pairs, cov = render_covisibility_sequence("apartment-1", duration=2.0, width=160, height=120)
+    n = len(rgb)
+    assert rgb.shape == (n, 120, 160, 3) and depth.shape == (n, 120, 160) and T.shape == (n, 4, 4)
+    assert n == 3 * 2 and sorted(set(agent.tolist())) == [0, 1, 2]
+    assert len(pairs) == 12 and np.all(pairs[:, 0] < pairs[:, 1]) and np.all(agent[pairs[:, 0]] != agent[pairs[:, 1]])
+    assert np.all((cov >= 0) & (cov <= 1))
+    i, j = pairs[-1]
+    assert cov[-1] == pytest.approx(covisibility_symmetric(T[i], depth[i], T[j], depth[j], K, stride=4))
