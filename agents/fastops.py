@@ -12,6 +12,20 @@ Why: profiling the agent on a 160x120 office sequence (docs/slam.md, "Speed") sh
   a quarter of an 8 s sequence's real-time budget. :class:`MapAdam` is the same update rule as
   ``torch.optim.Adam`` (bias-corrected, eps outside the square root, one step count per group,
   moments carried row by row on remap as :class:`cgsim.splat.optim.GaussianOptimizer`).
+
+December 2026 speed pass (issue 4; docs/rasterizer.md "Agent workload"):
+
+- SSIM: the ~30 numpy temporaries on strided crops are one numba pass (``_ssim_map_terms``)
+  and the blurs run in the images' dtype (float32 for the mapper). In-process A/B on the
+  office agent map: loss + backward of a mapping step 29.6 -> 24.1 ms CPU; gradients equal to
+  the float64 version to 1e-5 relative (float32 noise).
+- :func:`gn_photometric_system`: one Gauss-Newton linearisation of the tracker's render-once
+  alignment in one numba pass (warp, bilinear sample as cv2.remap, Huber weights, normal
+  equations); 3.9 -> 1.1 ms CPU for 15k template points. Not yet called by agents/tracker.py
+  (a proposed patch is in the issue note).
+- Tried and dropped: a fused L1 + D-SSIM + Pearson loss node (no gain over the composed loss
+  once SSIM was fast: 24 vs 32 ms per step in the same A/B) and a numba Adam step (0.76 vs
+  0.74 ms for torch's in-place ops at 15k Gaussians).
 """
 
 from __future__ import annotations
@@ -20,8 +34,9 @@ import math
 
 import numpy as np
 import torch
+from numba import njit
 
-__all__ = ["dssim_loss_fast", "MapAdam", "TwistAdam"]
+__all__ = ["dssim_loss_fast", "MapAdam", "TwistAdam", "gn_photometric_system"]
 
 _WIN = 11
 _SIGMA = 1.5
@@ -42,41 +57,75 @@ def _blur_same(z: np.ndarray) -> np.ndarray:
     return cv2.sepFilter2D(z, -1, _G, _G, borderType=cv2.BORDER_CONSTANT)
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def _ssim_map_terms(mx, my, sxx, syy, sxy, p, d_mu, d_sxx, d_sxy):
+    """Over the valid region (``p`` pixels in from each border) of the 'same'-blurred moments
+    [H, W, C]: returns sum of the SSIM map and writes, zero elsewhere, the adjoint seeds of
+    D-SSIM = (1 - mean S) / 2 with respect to the blurred mean, second moment and cross moment
+    (one pass instead of ~30 numpy temporaries on strided crops)."""
+    h, w, nc = mx.shape
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    k = -0.5 / ((h - 2 * p) * (w - 2 * p) * nc)  # dL/dS per SSIM-map entry
+    d_mu[:] = 0.0
+    d_sxx[:] = 0.0
+    d_sxy[:] = 0.0
+    tot = 0.0
+    for i in range(p, h - p):
+        for j in range(p, w - p):
+            for c in range(nc):
+                ux, uy = mx[i, j, c], my[i, j, c]
+                a1 = 2.0 * ux * uy + c1
+                a2 = 2.0 * (sxy[i, j, c] - ux * uy) + c2
+                b1 = ux * ux + uy * uy + c1
+                b2 = (sxx[i, j, c] - ux * ux) + (syy[i, j, c] - uy * uy) + c2
+                sv = a1 * a2 / (b1 * b2)
+                tot += sv
+                d_mu[i, j, c] = k * sv * (2.0 * uy / a1 - 2.0 * uy / a2 - 2.0 * ux / b1 + 2.0 * ux / b2)
+                d_sxx[i, j, c] = k * (-sv / b2)
+                d_sxy[i, j, c] = k * (2.0 * sv / a2)
+    return tot
+
+
+def _ssim_forward(x: np.ndarray, y: np.ndarray):
+    """Mean SSIM of [H, W, C] images (valid region) and the seeds its gradient needs.
+
+    The blurs run in the images' dtype (float32 for the mapper: 3.5x faster in cv2 than
+    float64, and the same precision as the float32 torch reference, whose moments are float32
+    too); the SSIM map and its seeds are float64."""
+    dt = np.float32 if (x.dtype == np.float32 and y.dtype == np.float32) else np.float64
+    x = np.ascontiguousarray(x, dtype=dt)
+    y = np.ascontiguousarray(y, dtype=dt)
+    p = _WIN // 2
+    h, w, nc = x.shape
+    d_mu, d_sxx, d_sxy = (np.empty(x.shape, np.float64) for _ in range(3))
+    tot = _ssim_map_terms(_blur_same(x), _blur_same(y), _blur_same(x * x), _blur_same(y * y),
+                          _blur_same(x * y), p, d_mu, d_sxx, d_sxy)
+    return tot / ((h - 2 * p) * (w - 2 * p) * nc), (x, y, d_mu, d_sxx, d_sxy)
+
+
+def _dssim_grad(saved) -> np.ndarray:
+    """d[(1 - SSIM) / 2]/dx [H, W, C] from :func:`_ssim_forward`'s saved arrays, in the images'
+    dtype: the adjoint of blur-then-crop is zero-pad-then-blur (symmetric kernel; the seeds are
+    already zero outside the valid region)."""
+    x, y, d_mu, d_sxx, d_sxy = saved
+    dt = x.dtype
+    b = [_blur_same(a.astype(dt)) for a in (d_mu, d_sxx, d_sxy)]
+    return b[0] + 2 * x * b[1] + y * b[2]
+
+
 class _DssimFn(torch.autograd.Function):
     @staticmethod
     def forward(ctx, a: torch.Tensor, b: torch.Tensor):
-        x = a.detach().cpu().numpy().astype(np.float64)
-        y = b.detach().cpu().numpy().astype(np.float64)
-        p = _WIN // 2
-        h, w = x.shape[:2]
-        crop = (slice(p, h - p), slice(p, w - p))
-        mx, my = _blur_same(x)[crop], _blur_same(y)[crop]
-        sxx, syy, sxy = _blur_same(x * x)[crop], _blur_same(y * y)[crop], _blur_same(x * y)[crop]
-        c1, c2 = 0.01 ** 2, 0.03 ** 2
-        a1 = 2 * mx * my + c1
-        a2 = 2 * (sxy - mx * my) + c2
-        b1 = mx * mx + my * my + c1
-        b2 = (sxx - mx * mx) + (syy - my * my) + c2
-        s = a1 * a2 / (b1 * b2)
+        val, saved = _ssim_forward(a.detach().cpu().numpy(), b.detach().cpu().numpy())
         ctx.save_for_backward(a, b)
-        ctx.np = (x, y, mx, my, a1, a2, b1, b2, s, crop, a.dtype)
-        return a.new_tensor((1.0 - s.mean()) / 2.0)
+        ctx.np = (saved, a.dtype)
+        return a.new_tensor((1.0 - val) / 2.0)
 
     @staticmethod
     def backward(ctx, g_out):
-        x, y, mx, my, a1, a2, b1, b2, s, crop, dt = ctx.np
-        k = -0.5 / s.size  # dL/dS per SSIM-map entry
-        d_mu = k * s * (2 * my / a1 - 2 * my / a2 - 2 * mx / b1 + 2 * mx / b2)
-        d_sxx = k * (-s / b2)
-        d_sxy = k * (2 * s / a2)
-
-        def adj(m):  # adjoint of blur-then-crop: zero-pad back and blur (symmetric kernel)
-            full = np.zeros_like(x)
-            full[crop] = m
-            return _blur_same(full)
-
-        gx = adj(d_mu) + 2 * x * adj(d_sxx) + y * adj(d_sxy)
-        ga = torch.from_numpy(gx.astype(np.float32)).to(dtype=dt) * g_out
+        saved, dt = ctx.np
+        gx = _dssim_grad(saved)
+        ga = torch.from_numpy(np.ascontiguousarray(gx)).to(dtype=dt) * g_out
         return ga, None
 
 
@@ -190,3 +239,113 @@ class TwistAdam:
             self.v[i].mul_(self.b2).addcmul_(g, g, value=1 - self.b2)
             bc1, bc2 = 1 - self.b1 ** self.t[i], 1 - self.b2 ** self.t[i]
             p.addcdiv_(self.m[i], (self.v[i].sqrt() / math.sqrt(bc2)).add_(self.eps), value=-self.lrs[i] / bc1)
+
+
+# ---------------------------------------------------------------- Gauss-Newton tracking: one pass
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _bilinear_cv(img, sx, sy):
+    """Bilinear sample of ``img`` [h, w] at (sx, sy), as cv2.remap(INTER_LINEAR) with float32
+    maps (OpenCV 5 blends with the exact fractional weights: measured 6.6e-8 max difference on
+    float32 images, i.e. cv2's own float32 rounding). Callers keep (sx, sy) inside
+    [0, w - 1] x [0, h - 1] (the tracker's 0.5 px margin); indices are clamped anyway."""
+    h, w = img.shape
+    fx0, fy0 = math.floor(sx), math.floor(sy)
+    ax, ay = sx - fx0, sy - fy0
+    x0 = min(max(int(fx0), 0), w - 1)
+    y0 = min(max(int(fy0), 0), h - 1)
+    x1, y1 = min(x0 + 1, w - 1), min(y0 + 1, h - 1)
+    top = float(img[y0, x0]) * (1.0 - ax) + float(img[y0, x1]) * ax
+    bot = float(img[y1, x0]) * (1.0 - ax) + float(img[y1, x1]) * ax
+    return top * (1.0 - ay) + bot * ay
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _gn_system(X_t, I_t, R, t, fx, fy, cx, cy, width, height, obs, gx, gy, hd, H, g, pc):
+    n = X_t.shape[0]
+    for a in range(6):
+        g[a] = 0.0
+        for b in range(6):
+            H[a, b] = 0.0
+    n_ok = 0
+    cost = 0.0
+    absr_sum = 0.0
+    wr2 = 0.0
+    wsum = 0.0
+    J = np.empty(6)
+    for i in range(n):
+        x = R[0, 0] * X_t[i, 0] + R[0, 1] * X_t[i, 1] + R[0, 2] * X_t[i, 2] + t[0]
+        y = R[1, 0] * X_t[i, 0] + R[1, 1] * X_t[i, 1] + R[1, 2] * X_t[i, 2] + t[1]
+        z = R[2, 0] * X_t[i, 0] + R[2, 1] * X_t[i, 1] + R[2, 2] * X_t[i, 2] + t[2]
+        if pc.shape[0]:
+            pc[i] = np.nan
+        if not (z > 1e-3):
+            continue
+        iz = 1.0 / z
+        u = fx * x * iz + cx
+        v = fy * y * iz + cy
+        if not (u >= 0.5 and u <= width - 1.5 and v >= 0.5 and v <= height - 1.5):
+            continue
+        n_ok += 1
+        # the tracker hands cv2.remap float32 maps: sample at the same rounded coordinates
+        su, sv = float(np.float32(u)), float(np.float32(v))
+        r = _bilinear_cv(obs, su, sv) - I_t[i]
+        ar = abs(r)
+        absr_sum += ar
+        w = min(1.0, hd / max(ar, 1e-12))
+        wr2 += w * r * r
+        wsum += w
+        hub = 0.5 * r * r if ar <= hd else hd * (ar - 0.5 * hd)
+        cost += hub
+        if pc.shape[0]:
+            pc[i] = hub
+        ga = _bilinear_cv(gx, su, sv) * fx * iz
+        gb = _bilinear_cv(gy, su, sv) * fy * iz
+        gc = -(ga * x + gb * y) * iz
+        J[0], J[1], J[2] = ga, gb, gc
+        J[3], J[4], J[5] = y * gc - z * gb, z * ga - x * gc, x * gb - y * ga
+        for a in range(6):
+            wa = w * J[a]
+            g[a] += wa * r
+            for b in range(a, 6):
+                H[a, b] += wa * J[b]
+    for a in range(6):
+        for b in range(a):
+            H[a, b] = H[b, a]
+    cost += 0.5 * hd * hd * (n - n_ok)
+    return n_ok, cost, absr_sum, wr2, wsum
+
+
+def gn_photometric_system(X_t: np.ndarray, I_t: np.ndarray, T_rel: np.ndarray, intr, obs: np.ndarray,
+                          gx: np.ndarray, gy: np.ndarray, huber_delta: float, point_cost: bool = False):
+    """One Gauss-Newton linearisation of the tracker's render-once photometric alignment, fused
+    into a single pass (agents/tracker.py ``_track_gn`` computes the same with ~25 numpy calls).
+
+    X_t [n, 3] template points (template camera, m); I_t [n] their intensities; T_rel [4, 4]
+    template camera -> current camera; intr: CameraIntrinsics of this pyramid level; obs, gx, gy
+    [h, w] float32 observed intensity and its Sobel/8 gradients. Points are warped, kept when
+    z > 1 mm and 0.5 <= u <= w - 1.5, 0.5 <= v <= h - 1.5, sampled exactly as cv2.remap
+    INTER_LINEAR does with float32 maps, Huber-weighted with ``huber_delta``.
+
+    Returns (H [6, 6], g [6], n_ok, cost_sum, absr_sum, wr2_sum, w_sum): the normal equations
+    sum w J^T J and sum w J^T r for the twist (rho, phi) of a left update of T_cw; the Huber cost
+    summed over the kept points plus 0.5 delta^2 for each point that left the image; sum |r|;
+    sum w r^2 and sum w (for the photometric variance). With ``point_cost`` an eighth item, the
+    Huber cost of every template point [n] (NaN where it left the image), for the tracker's
+    ``gn_common_cost`` step test.
+    """
+    X_t = np.ascontiguousarray(X_t, dtype=np.float64)
+    I_t = np.ascontiguousarray(I_t, dtype=np.float64)
+    T_rel = np.asarray(T_rel, dtype=np.float64)
+    H = np.empty((6, 6))
+    g = np.empty(6)
+    pc = np.empty(X_t.shape[0] if point_cost else 0)
+    res = _gn_system(X_t, I_t, np.ascontiguousarray(T_rel[:3, :3]), np.ascontiguousarray(T_rel[:3, 3]),
+                     float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy), int(intr.width),
+                     int(intr.height), np.ascontiguousarray(obs, dtype=np.float32),
+                     np.ascontiguousarray(gx, dtype=np.float32), np.ascontiguousarray(gy, dtype=np.float32),
+                     float(huber_delta), H, g, pc)
+    n_ok, cost, absr, wr2, wsum = res
+    out = (H, g, int(n_ok), float(cost), float(absr), float(wr2), float(wsum))
+    return out + (pc,) if point_cost else out
+

@@ -21,7 +21,11 @@ began (the machine is shared). Rows named ``numba-frustum`` render a map of N Ga
 of which only the ones of the plain ``n_in_view``-map are in front of the camera (the
 rest are behind it, beside it or beyond ``far``): they should cost about as much as that
 map. The torch reference runs only where it fits in time/memory (10k at 160x120 and,
-unless --quick, 30k at 160x120). ``--threads`` sets the numba thread count (default:
+unless --quick, 30k at 160x120). ``--agent-run DIR --calib YAML`` adds ``numba-agentmap``
+rows: the final map of a SLAM run (DIR/map.ply) rendered at its keyframe poses
+(DIR/keyframes.txt, cycled) with the dataset's intrinsics -- the agent's real workload
+(close-range maps composite 30-40 Gaussians per pixel, far more than the room scene).
+``--threads`` sets the numba thread count (default:
 rasterize's own, 1 on <= 2 CPUs); ``--torch-threads`` torch's intra-op threads (default 1,
 as the SLAM agents set it: torch's OpenMP threads made the loss/backward glue 3x dearer
 on the shared 2-core VM).
@@ -137,11 +141,43 @@ def _median_ms(fn, repeats: int) -> tuple[float, float, float]:
     return statistics.median(ts), (max(ts) - min(ts)), statistics.median(cs)
 
 
+def agent_scene(run_dir: Path, calib: Path):
+    """(map, [T_world_cam], K, width, height) of a SLAM run's final map and keyframe poses."""
+    import yaml
+    from scipy.spatial.transform import Rotation
+
+    from cgsim.splat.gaussian_map import GaussianMap
+
+    gmap = GaussianMap.from_ply(run_dir / "map.ply")
+    for p in gmap.parameters().values():
+        p.requires_grad_(False)
+    poses = []
+    for r in np.atleast_2d(np.loadtxt(run_dir / "keyframes.txt")):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_quat(r[4:8]).as_matrix()  # TUM: tx ty tz qx qy qz qw
+        T[:3, 3] = r[1:4]
+        poses.append(T)
+    c = yaml.safe_load(calib.read_text())
+    return gmap, poses, np.array(c["K"], dtype=np.float64), int(c["width"]), int(c["height"])
+
+
 def bench_row(backend: str, width: int, height: int, n: int, repeats: int,
-              n_view: int | None = None) -> dict:
+              n_view: int | None = None, agent: tuple | None = None) -> dict:
     load0 = os.getloadavg()[0]
-    gmap, T = room_scene(n) if n_view is None else frustum_scene(n, n_view)
-    K = intrinsics(width, height)
+    if agent is not None:
+        gmap, poses, K, width, height = agent
+        n = len(gmap)
+        cyc = {"i": 0}
+
+        def next_T():
+            cyc["i"] += 1
+            return poses[cyc["i"] % len(poses)]
+    else:
+        gmap, T = room_scene(n) if n_view is None else frustum_scene(n, n_view)
+        K = intrinsics(width, height)
+
+        def next_T():
+            return T
     rng = np.random.default_rng(1)
     target = torch.tensor(rng.random((height, width, 3)), dtype=torch.float32)
     tdepth = torch.tensor(rng.uniform(1, 4, (height, width)), dtype=torch.float32)
@@ -150,7 +186,7 @@ def bench_row(backend: str, width: int, height: int, n: int, repeats: int,
 
     def fwd():
         with torch.no_grad():
-            out = R.render(gmap, T, K, width, height, backend=backend.split("-")[0])
+            out = R.render(gmap, next_T(), K, width, height, backend=backend.split("-")[0])
         info["evals"] = out.n_alpha_evals
         info["visible"] = int(out.visible.sum())
 
@@ -159,7 +195,7 @@ def bench_row(backend: str, width: int, height: int, n: int, repeats: int,
 
     def pose():
         xi = torch.zeros(6, requires_grad=True)
-        out = R.render(gmap, T, K, width, height, backend=backend.split("-")[0], pose_delta=xi,
+        out = R.render(gmap, next_T(), K, width, height, backend=backend.split("-")[0], pose_delta=xi,
                        pose_only=True)
         loss_of(out).backward()
 
@@ -170,7 +206,7 @@ def bench_row(backend: str, width: int, height: int, n: int, repeats: int,
             p.requires_grad_(True)
             p.grad = None
         xi = torch.zeros(6, requires_grad=True)
-        out = R.render(gmap, T, K, width, height, backend=backend.split("-")[0], pose_delta=xi)
+        out = R.render(gmap, next_T(), K, width, height, backend=backend.split("-")[0], pose_delta=xi)
         loss_of(out).backward()
         for p in params:
             p.requires_grad_(False)
@@ -201,6 +237,10 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--no-torch", action="store_true", help="skip the torch reference")
     ap.add_argument("--threads", type=int, default=None, help="numba threads (default: rasterize's)")
+    ap.add_argument("--agent-run", type=Path, default=None,
+                    help="a SLAM run folder (map.ply, keyframes.txt): add rows rendering its map")
+    ap.add_argument("--calib", type=Path, default=None, help="the run's dataset calib.yaml (K, width, height)")
+    ap.add_argument("--only-agent", action="store_true", help="with --agent-run: skip the room-scene rows")
     ap.add_argument("--torch-threads", type=int, default=1,
                     help="torch.set_num_threads (default 1, as the SLAM agents; 0 keeps torch's)")
     args = ap.parse_args(argv)
@@ -218,7 +258,14 @@ def main(argv=None) -> int:
     print(f"numba warm-up (compile or cache load): {time.perf_counter() - t0:.1f} s")
     jobs = [("numba", w, h, n, None) for (w, h) in sizes for n in counts]
     jobs += [("numba-frustum", 160, 120, 100_000, 20_000), ("numba", 160, 120, 20_000, None)]
-    if not args.no_torch:
+    agent = None
+    if args.agent_run is not None:
+        if args.calib is None:
+            ap.error("--agent-run needs --calib (the dataset's calib.yaml)")
+        agent = agent_scene(args.agent_run, args.calib)
+        jobs = [] if args.only_agent else jobs
+        jobs.append(("numba-agentmap", agent[3], agent[4], len(agent[0]), None))
+    if not args.no_torch and not args.only_agent:
         jobs += [("torch", 160, 120, 10_000, None)] + ([] if args.quick else [("torch", 160, 120, 30_000, None)])
     rows = []
     hdr = (f"{'backend':13} {'size':>8} {'N':>7} {'vis':>6} {'fwd ms':>8} {'fwd+pose':>9} "
@@ -226,7 +273,9 @@ def main(argv=None) -> int:
     print(hdr)
     for backend, w, h, n, nv in jobs:
         row = bench_row(backend, w, h, n, repeats if backend.startswith("numba") else max(2, repeats // 7),
-                        n_view=nv)
+                        n_view=nv, agent=agent if backend == "numba-agentmap" else None)
+        if backend == "numba-agentmap":
+            row["agent_run"] = str(args.agent_run)
         rows.append(row)
         rate = row["alpha_evals_per_s"]
         c = row["cpu_ms"]

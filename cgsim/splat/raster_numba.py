@@ -60,7 +60,10 @@ _EXP_R = math.log(2.0) / _EXP_STEPS
 _EXP_TAB = np.array([2.0 ** (-k / _EXP_STEPS) for k in range(64 * _EXP_STEPS)])
 _EXP_KMAX = 64 * _EXP_STEPS - 1
 
-_opts = dict(fastmath=True, cache=True, error_model="numpy")  # no ZeroDivision checks
+# nogil: the kernels touch only numpy arrays, so they release the GIL and a mapping thread's
+# forward/backward runs on the second core while the tracking thread renders (agents/agent.py
+# ``mapping.threaded``). error_model numpy: no ZeroDivision checks.
+_opts = dict(fastmath=True, cache=True, error_model="numpy", nogil=True)
 
 
 @njit(**_opts)
@@ -715,7 +718,7 @@ def _project_bwd(means, quats, log_scales, logits, Rcw, tcw, fx, fy, lims, order
             g_quats[i, 3] = (gz - qz * dot) * inv
 
 
-@njit(cache=True)  # no fastmath: it would fold x * 0 to 0
+@njit(cache=True, nogil=True)  # no fastmath: it would fold x * 0 to 0
 def _nonfinite(a):
     """True when the (any-shape, contiguous) float array holds a NaN or an inf.
 

@@ -281,7 +281,7 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
         if dev.type != "cpu":
             raise ValueError("render: the numba backend needs CPU tensors; use backend='gsplat' on CUDA")
         R0 = T64[:3, :3].T.copy()
-        cfg = _NumbaCfg(cam, tile_size, R0, -(R0 @ T64[:3, 3]))
+        cfg = _NumbaCfg(cam, tile_size, R0, -(R0 @ T64[:3, 3]), grad=torch.is_grad_enabled())
         color, dacc, opac, visible, radii = _NumbaRasterize.apply(*gt, pose_delta, None, None, cfg)
         n_eval = cfg.n_eval
     else:
@@ -293,7 +293,7 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
             from .raster_gsplat import rasterize_gsplat
             color, dacc, opac, visible, radii = rasterize_gsplat(*gt, R_cw, t_cw, cam, tile=tile_size)
         else:
-            cfg = _NumbaCfg(cam, tile_size, None, None)
+            cfg = _NumbaCfg(cam, tile_size, None, None, grad=torch.is_grad_enabled())
             color, dacc, opac, visible, radii = _NumbaRasterize.apply(*gt, None, R_cw, t_cw, cfg)
             n_eval = cfg.n_eval
 
@@ -318,6 +318,7 @@ class _NumbaCfg:
     R0: np.ndarray | None      # world->camera before pose_delta (fast path), float64
     t0: np.ndarray | None
     n_eval: int = -1
+    grad: bool = True          # grad mode at the call (inside Function.forward it is always off)
 
 
 class _NumbaRasterize(torch.autograd.Function):
@@ -354,7 +355,11 @@ class _NumbaRasterize(torch.autograd.Function):
         cam = cfg.cam
         st = rn.forward(_np(means), _np(quats), _np(log_scales), _np(opacity_logits), _np(colors),
                         R_cw, t_cw, cam.fx, cam.fy, cam.cx, cam.cy, cam.width, cam.height,
-                        cam.near, cam.far, cfg.tile, record=any(ctx.needs_input_grad))
+                        cam.near, cam.far, cfg.tile,
+                        # needs_input_grad stays True under torch.no_grad(): without the
+                        # grad-mode test every no-grad render of a trainable map (keyframe
+                        # renders, evaluation) wrote the backward's contribution log (~3 ms)
+                        record=cfg.grad and any(ctx.needs_input_grad))
         cfg.n_eval = st.n_eval_fwd
         ctx.st = st
         ctx.cfg = cfg

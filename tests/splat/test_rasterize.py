@@ -492,3 +492,59 @@ def test_in_place_change_between_forward_and_backward_raises():
         scene.means.add_(0.01)
     with pytest.raises(RuntimeError, match="inplace"):
         out.color.sum().backward()
+
+
+def test_no_grad_render_of_trainable_map_writes_no_contribution_log(monkeypatch):
+    """needs_input_grad stays True under torch.no_grad(); the backward's log must not be written
+    then (it cost ~3 ms per keyframe/evaluation render), and the image must not change."""
+    from cgsim.splat import raster_numba as rn
+    seen = []
+    real = rn.forward
+
+    def spy(*a, **kw):
+        seen.append(kw.get("record"))
+        return real(*a, **kw)
+
+    monkeypatch.setattr(rn, "forward", spy)
+    scene = random_scene(120, torch.float32, grad=True)
+    with torch.no_grad():
+        a = render(scene, np.eye(4), K32, 32, 24, backend="numba")
+    b = render(scene, np.eye(4), K32, 32, 24, backend="numba")
+    assert seen == [False, True]
+    assert not a.color.requires_grad and b.color.requires_grad
+    assert torch.equal(a.color, b.color.detach()) and torch.equal(a.depth, b.depth.detach())
+    b.color.sum().backward()  # the grad-mode render still has its log for the backward
+    assert scene.means.grad is not None
+
+
+def test_kernels_release_the_gil_and_concurrent_renders_are_exact():
+    """Every kernel is compiled nogil (so a mapping thread overlaps tracking); renders and
+    backwards running concurrently in two threads give exactly the sequential results."""
+    import threading
+
+    from cgsim.splat import raster_numba as rn
+    for name, k in list(rn._PAR.items()) + list(rn._SER.items()):
+        assert k.targetoptions.get("nogil"), name
+    for k in (rn._bin_gather, rn._bin_fill, rn._reduce_pairs, rn._sum_rows, rn._nonfinite):
+        assert k.targetoptions.get("nogil"), k.__name__
+    scenes = [random_scene(300, torch.float64, grad=True, seed=s) for s in (3, 4)]
+
+    def run(s):
+        out = render(s, np.eye(4), K32, 32, 24, backend="numba")
+        return (out.color.detach().clone(),) + torch.autograd.grad(weighted_loss(out), [s.means, s.colors])
+
+    ref = [run(s) for s in scenes]
+    got = [None, None]
+
+    def worker(i):
+        for _ in range(5):
+            got[i] = run(scenes[i])
+
+    th = [threading.Thread(target=worker, args=(i,)) for i in (0, 1)]
+    for t in th:
+        t.start()
+    for t in th:
+        t.join()
+    for r, g in zip(ref, got):
+        for a, b in zip(r, g):
+            assert torch.equal(a, b)
