@@ -223,7 +223,8 @@ class SlamAgent:
             with self.timer("tracking"), self._lock:
                 res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
                                          None if depth_est is None else depth_est.depth,
-                                         use_prior=self._inertial_prior(frame))
+                                         use_prior=self._inertial_prior(frame),
+                                         depth_bias=self.mapper.render_depth_bias)
             T = res.T_world_cam
             self.last_track = res
         with self.timer("keyframe_decision"):

@@ -93,6 +93,31 @@ class TrackingConfig:
     gn_damping: float = 1e-4
     """Gauss-Newton: Levenberg-Marquardt damping relative to the Hessian diagonal (ours)."""
 
+    gn_common_cost: bool = True
+    """Gauss-Newton: the Levenberg-Marquardt step test compares the Huber cost of the old and new
+    pose on the template points inside the image at both (ours). The old test counted points
+    that left the image as outliers, which penalises forward motion (the floor leaves through
+    the bottom edge). Measured alone it did not remove the short tracked steps on hall
+    fast-straight (those came from the rendered depth, ``low_alpha_depth``); with the final
+    defaults, hall square ATE 45 cm on vs 53 cm off (single runs; the hall runs are chaotic)."""
+
+    low_alpha_depth: bool = False
+    """Gauss-Newton: back-project the template with the depth rendered without transmittance
+    (opacities made small, ``mapper.low_alpha_depth``) where it agrees with the normal render
+    (ours). The expected depth of opaque splats on a slanted surface is biased short (3-10 % on
+    the hall floor) and the tracked translation scales with the template depth. Off by default:
+    end to end it did not pay (with the surface-aligned seeds, on vs off: hall slow 4.1 vs 2.8 cm,
+    office 1.55 vs 1.45 cm, apartment tour (oracle) 25 vs 10 cm, hall fast 84 vs 105 cm, single
+    runs) and costs one extra render per frame."""
+
+    gn_correct_depth_bias: bool = False
+    """Gauss-Newton: divide the template's rendered depth by the mapper's measured rendered-depth
+    bias median(D_render / D_keyframe) (ours). The expected depth sum(w_i z_i) / O is biased short
+    (2-5 % on the hall's grazing floor) and the tracked translation scales with the template
+    depth. Off by default: the keyframe measurement confounds the bias with the map's scale error
+    (hall fast-straight, oracle depth: tracked/true step 0.898 -> 0.915 only); ``low_alpha_depth``
+    removes the bias at the source instead."""
+
     gn_huber_delta: float = 0.1
     """Gauss-Newton: Huber threshold on the photometric residual (intensity in [0, 1]) (ours)."""
 
@@ -190,6 +215,15 @@ class MappingConfig:
     """Gaussian std = factor * stride * depth / f: one sample spacing, so neighbours overlap and
     a single layer renders opaque (> 0.99) (ours)."""
 
+    init_flat_ratio: float = 0.2
+    """Seeded Gaussians are surface-aligned discs (ours, beyond the paper): the normal from the
+    keyframe's depth map, std along it ``init_flat_ratio`` times the in-plane std. The rendered
+    expected depth of isotropic blobs on a grazing surface (the hall's floor) was 7-10 % short,
+    which shortened every tracked step. 0 or >= 1: isotropic (3DGS/paper)."""
+
+    init_max_stretch: float = 3.0
+    """In-plane std along the ray's footprint is stretched by 1/|cos(incidence)|, at most this (ours)."""
+
     add_opacity_threshold: float = 0.99
     """New Gaussians only where the rendered opacity is below this (ours, as the tracking mask)."""
 
@@ -225,10 +259,23 @@ class MappingConfig:
     """Scale each new keyframe's depth estimate by the median ratio rendered/estimated depth over
     its opaque pixels before seeding Gaussians (ours, beyond the paper: removes the metric MDE's
     per-frame scale error, which otherwise drifts the map scale)."""
+    low_alpha_depth: bool = False
+    """Depth scale alignment, the 'map misses a surface' test and the render-bias measurement use
+    the transmittance-free rendered depth (``mapper.low_alpha_depth``; ours, see the tracking field
+    of the same name). Two extra renders per keyframe. Off by default (see there)."""
     align_min_fraction: float = 0.2
     """Depth scale alignment needs at least this fraction of the image opaque in the map (ours)."""
     align_max_correction: float = 0.3
     """Depth scale alignment is clamped to 1 +- this (ours)."""
+    align_reject: bool = False
+    """A keyframe whose alignment factor is beyond ``align_max_correction`` keeps its metric
+    depth estimate unscaled instead of being clamped (ours): a disagreement that large (3 sigma of
+    the simulated model's 5 % scale error) means the map or the tracked pose is wrong there.
+    Off: with a 0.15 limit it made hall slow-straight 17.9 cm (4.1 cm off) and fast 146 cm."""
+    align_gain: float = 1.0
+    """Fraction (in log scale) of the alignment factor applied (ours; 1 = full alignment to the map,
+    < 1 pulls the map scale back towards the depth model's metric average). 0.7 measured worse
+    on every case (office 2.25 vs 1.55 cm, hall fast 143 vs 84 cm), so 1."""
     depth_min_m: float = 0.05
     """Depth estimates below this are treated as invalid when seeding (ours)."""
 

@@ -83,7 +83,59 @@ class MappingStats:
     losses: list = field(default_factory=list)
 
 
+def low_alpha_depth(gmap, T_world_cam, intr: CameraIntrinsics, backend: str, depth: np.ndarray,
+                    logit_shift: float = 4.0, max_rel_diff: float = 0.1) -> np.ndarray:
+    """Rendered depth with every opacity made small (logit clamped to <= 0, minus ``logit_shift``),
+    used where it agrees with ``depth`` (the normal render) within ``max_rel_diff``.
+
+    Why (ours): the expected depth sum_i w_i z_i / O uses each Gaussian's centre depth, and with
+    opaque Gaussians the front-to-back weights favour the nearest overlapping splat, so a slanted
+    surface renders short (3 % for fresh stride-2 seeds on the hall floor, 10 % once the splats
+    seeded from afar are seen up close). Without transmittance the weights are the splats'
+    footprints alone, symmetric around the pixel, and on a locally planar surface the weighted
+    centre depth is the surface depth. Where another surface is behind (the two renders disagree)
+    the normal depth is kept."""
+    from cgsim.splat.gaussian_map import GaussianMap
+    from cgsim.splat.rasterize import render
+
+    g = gmap.detach()
+    low = GaussianMap(g.means, g.quats, g.log_scales, g.opacity_logits.clamp(max=0.0) - logit_shift, g.colors)
+    with torch.no_grad():
+        out = render(low, np.asarray(T_world_cam, dtype=np.float64), intr.K, intr.width, intr.height,
+                     backend=backend)
+    d2 = out.depth.cpu().numpy()
+    ok = (d2 > 0) & np.isfinite(d2) & (np.abs(d2 - depth) <= max_rel_diff * np.abs(depth))
+    return np.where(ok, d2, depth).astype(np.float32)
+
+
+def depth_normals(depth: np.ndarray, intr: CameraIntrinsics, max_rel_step: float = 0.1):
+    """Camera-frame unit normals [H, W, 3] of a depth map (central differences of the
+    back-projected points, facing the camera) and their validity [H, W] (all four neighbours
+    valid and within ``max_rel_step`` relative depth of the centre: no occlusion boundary)."""
+    d = np.asarray(depth, dtype=np.float64)
+    h, w = d.shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    P = np.stack([(uu - intr.cx) / intr.fx * d, (vv - intr.cy) / intr.fy * d, d], -1)
+    n = np.zeros((h, w, 3))
+    ok = np.zeros((h, w), bool)
+    du = P[1:-1, 2:] - P[1:-1, :-2]
+    dv = P[2:, 1:-1] - P[:-2, 1:-1]
+    c = d[1:-1, 1:-1]
+    nb = np.stack([d[1:-1, 2:], d[1:-1, :-2], d[2:, 1:-1], d[:-2, 1:-1]], -1)
+    good = (c > 0) & (nb > 0).all(-1) & (np.abs(nb - c[..., None]) <= max_rel_step * np.maximum(c, 1e-9)[..., None]).all(-1)
+    cr = np.cross(du, dv)
+    nrm = np.linalg.norm(cr, axis=-1)
+    good &= nrm > 1e-12
+    cr = cr / np.maximum(nrm, 1e-12)[..., None]
+    ray = P[1:-1, 1:-1] / np.maximum(np.linalg.norm(P[1:-1, 1:-1], axis=-1), 1e-12)[..., None]
+    cr = np.where(((cr * ray).sum(-1) > 0)[..., None], -cr, cr)  # face the camera
+    n[1:-1, 1:-1] = cr
+    ok[1:-1, 1:-1] = good
+    return n, ok
+
+
 def _seed_gaussians(kf: Keyframe, intr: CameraIntrinsics, mask: np.ndarray | None, cfg: MappingConfig):
+    from cgsim.geometry import rotmat_to_quat
     from cgsim.splat.gaussian_map import GaussianMap
 
     d = np.where((kf.depth >= cfg.depth_min_m) & (kf.depth <= cfg.depth_max_m), kf.depth, 0.0)
@@ -94,9 +146,33 @@ def _seed_gaussians(kf: Keyframe, intr: CameraIntrinsics, mask: np.ndarray | Non
     Pw = X @ T[:3, :3].T + T[:3, 3]
     cols = kf.rgb[vu[:, 0], vu[:, 1]].astype(np.float32) / 255.0
     f = 0.5 * (intr.fx + intr.fy)
-    scales = np.maximum(cfg.init_scale_factor * cfg.init_stride * X[:, 2] / f, 1e-4)
-    return GaussianMap.from_points(Pw.astype(np.float32), cols, scales.astype(np.float32),
-                                   opacity=float(np.clip(cfg.init_opacity, 1e-3, 1 - 1e-3)))
+    s = np.maximum(cfg.init_scale_factor * cfg.init_stride * X[:, 2] / f, 1e-4)
+    if cfg.init_flat_ratio <= 0 or cfg.init_flat_ratio >= 1:
+        return GaussianMap.from_points(Pw.astype(np.float32), cols, s.astype(np.float32),
+                                       opacity=float(np.clip(cfg.init_opacity, 1e-3, 1 - 1e-3)))
+    # surface-aligned discs (ours): thin along the depth map's normal, the in-plane axis along
+    # the ray's footprint stretched by 1/|cos(incidence)| so a grazing surface stays opaque
+    N, okn = depth_normals(d, intr)
+    n = N[vu[:, 0], vu[:, 1]]
+    ok = okn[vu[:, 0], vu[:, 1]]
+    ray = X / np.maximum(np.linalg.norm(X, axis=1, keepdims=True), 1e-12)
+    cosi = np.abs((n * ray).sum(1))
+    a1 = ray - (ray * n).sum(1, keepdims=True) * n  # ray projected into the plane
+    a1n = np.linalg.norm(a1, axis=1)
+    ok &= a1n > 1e-6
+    a1 = a1 / np.maximum(a1n, 1e-12)[:, None]
+    a2 = np.cross(n, a1)
+    Rc = np.stack([a1, a2, n], -1)  # columns: body axes in the camera frame
+    Rw = T[:3, :3][None] @ Rc
+    stretch = 1.0 / np.maximum(cosi, 1.0 / max(cfg.init_max_stretch, 1.0))
+    sc = np.stack([s * stretch, s, s * cfg.init_flat_ratio], -1)
+    sc = np.where(ok[:, None], sc, s[:, None])
+    g = GaussianMap.from_points(Pw.astype(np.float32), cols, sc.astype(np.float32),
+                                opacity=float(np.clip(cfg.init_opacity, 1e-3, 1 - 1e-3)))
+    q = rotmat_to_quat(Rw[ok])
+    with torch.no_grad():
+        g.quats[torch.from_numpy(np.nonzero(ok)[0])] = torch.from_numpy(q).float()
+    return g
 
 
 class Mapper:
@@ -162,6 +238,8 @@ class Mapper:
             out = self.render(kf.T_world_cam)
             op = out.opacity.cpu().numpy()
             dr = out.depth.cpu().numpy()
+            if c.low_alpha_depth:
+                dr = low_alpha_depth(self.gmap, kf.T_world_cam, self.intr, self.backend, dr)
             if c.align_depth_scale:
                 self._align_depth(kf, op, dr)
             front = (kf.depth > 0) & (dr > 0) & (kf.depth < dr * (1.0 - c.add_depth_rel_error))
@@ -207,15 +285,28 @@ class Mapper:
         s = float(np.median(ratio)) / bias
         if not np.isfinite(s):
             return
+        if c.align_reject and abs(np.log(s)) > np.log1p(c.align_max_correction):
+            # far beyond the depth model's scale error: the map or the pose is wrong here, not
+            # the estimate; trust the metric estimate as is (ours)
+            kf.depth_scale = 1.0
+            return
         s = float(np.clip(s, 1.0 - c.align_max_correction, 1.0 + c.align_max_correction))
+        s = float(np.exp(c.align_gain * np.log(s)))
         kf.depth = (kf.depth * s).astype(np.float32)
         kf.depth_scale = s
         kf._cache.clear()
+
+    @property
+    def render_depth_bias(self) -> float:
+        """median(D_render / D_keyframe) over the last 5 keyframes at their own poses (1 if none)."""
+        return float(np.median(self._render_bias[-5:])) if self._render_bias else 1.0
 
     def note_render(self, kf: Keyframe, depth_r: np.ndarray, opacity: np.ndarray) -> None:
         """Record the rendered-depth bias median(rendered / keyframe depth) at a keyframe's own
         pose after its mapping (used by the depth scale alignment)."""
         c = self.cfg
+        if c.low_alpha_depth and len(self.gmap):
+            depth_r = low_alpha_depth(self.gmap, kf.T_world_cam, self.intr, self.backend, depth_r)
         m = (opacity > c.add_opacity_threshold) & (kf.depth > 0) & (depth_r > 0)
         if m.sum() < c.align_min_fraction * m.size:
             return

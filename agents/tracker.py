@@ -103,12 +103,14 @@ class Tracker:
     # ------------------------------------------------------------------ public
 
     def track(self, gmap, rgb: np.ndarray, T_init: np.ndarray, depth_est: np.ndarray | None = None,
-              method: str | None = None, use_prior: bool = False) -> TrackResult:
+              method: str | None = None, use_prior: bool = False, depth_bias: float = 1.0) -> TrackResult:
         """Optimise T_world_cam of image ``rgb`` [H, W, 3] from ``T_init`` against the fixed map.
 
         depth_est [H, W] metres (0 = unknown) enables the Pearson term (adam only).
         use_prior: ``T_init`` is an IMU prediction; GN adds the prior pose term
         (``gn_prior_sigma_*``) to its normal equations.
+        depth_bias: the rendered expected depth's bias median(D_render / D_true) measured by the
+        mapper; GN divides the template depth by it (``gn_correct_depth_bias``).
         """
         method = method or self.cfg.method
         if len(gmap) == 0:
@@ -116,7 +118,9 @@ class Tracker:
         if method == "adam":
             res = self._track_adam(gmap, rgb, T_init, depth_est)
         elif method == "gauss_newton":
-            res = self._track_gn(gmap, rgb, T_init, self._prior_weights() if use_prior else None)
+            b = float(depth_bias) if self.cfg.gn_correct_depth_bias and np.isfinite(depth_bias) else 1.0
+            res = self._track_gn(gmap, rgb, T_init, self._prior_weights() if use_prior else None,
+                                 depth_scale=1.0 / float(np.clip(b, 0.8, 1.2)))
         else:
             raise ValueError(f"tracking.method: unknown {method!r} (expected 'gauss_newton' or 'adam')")
         dev = np.linalg.norm(res.T_world_cam[:3, 3] - np.asarray(T_init)[:3, 3])
@@ -191,6 +195,10 @@ class Tracker:
             out = _render(gmap, se3_inverse(T_cw), intr, self.backend)
         op = out.opacity.numpy()
         dep = out.depth.numpy()
+        if cfg.low_alpha_depth:
+            from .mapper import low_alpha_depth
+
+            dep = low_alpha_depth(gmap, se3_inverse(T_cw), intr, self.backend, dep)
         gray = to_gray(out.color.numpy())
         m = opacity_mask(op, cfg.opacity_threshold, cfg.min_mask_fraction) & (dep > 1e-3) & np.isfinite(dep)
         if cfg.gn_depth_edge > 0:
@@ -228,7 +236,8 @@ class Tracker:
             return None
         return np.array([1 / st ** 2] * 3 + [1 / sr ** 2] * 3, dtype=np.float64)
 
-    def _track_gn(self, gmap, rgb, T_init, prior_w: np.ndarray | None = None) -> TrackResult:
+    def _track_gn(self, gmap, rgb, T_init, prior_w: np.ndarray | None = None,
+                  depth_scale: float = 1.0) -> TrackResult:
         """Render-once direct alignment (module docstring): one render at the prior per pass.
 
         prior_w [6]: diag of the prior pose term's information (``_prior_weights``), or None.
@@ -251,6 +260,8 @@ class Tracker:
         obs_pyr = {}
         for pass_ in range(max(cfg.gn_renders, 1)):
             tmpl = self._template(gmap, T_cw, intr0)
+            if depth_scale != 1.0:
+                tmpl = (tmpl[0], tmpl[1] * np.float32(depth_scale), tmpl[2])
             renders += 1
             T_cw_t = T_cw.copy()
             pyr = [tmpl]
@@ -308,12 +319,32 @@ class Tracker:
                         # photometric noise variance: Huber-weighted mean squared residual
                         sig2 = float(np.clip((w * r * r).sum() / max(w.sum(), 1e-9), 1e-4, hd * hd))
                         Wp = np.diag(prior_w * sig2 * cfg.gn_prior_pixel_correlation)
-                    cost = (np.where(absr <= hd, 0.5 * r * r, hd * (absr - 0.5 * hd)).sum()
-                            + 0.5 * hd * hd * (len(ok) - ok.sum()))
-                    if Wp is not None:
-                        cost += 0.5 * float(e_p @ Wp @ e_p)
-                    cost /= len(ok)
-                    if prev is not None and cost > prev[0]:
+                    hub = np.where(absr <= hd, 0.5 * r * r, hd * (absr - 0.5 * hd))
+                    if cfg.gn_common_cost:
+                        # compare costs on the points inside the image at both poses: counting the
+                        # points that leave the image as outliers penalises forward motion (the
+                        # floor leaves through the bottom edge) and biased tracked steps short
+                        cvec = np.full(len(ok), np.nan)
+                        cvec[ok] = hub
+                        if prev is not None:
+                            both = np.isfinite(prev[4]) & ok
+                            nb = max(int(both.sum()), 1)
+                            cost = float(cvec[both].sum()) / nb
+                            pcost = float(prev[4][both].sum()) / nb
+                        else:
+                            cost = pcost = float(hub.sum()) / max(len(hub), 1)
+                        if Wp is not None:
+                            cost += 0.5 * float(e_p @ Wp @ e_p) / len(ok)
+                            if prev is not None:
+                                pcost += prev[5]
+                    else:
+                        cvec = None
+                        cost = hub.sum() + 0.5 * hd * hd * (len(ok) - ok.sum())
+                        if Wp is not None:
+                            cost += 0.5 * float(e_p @ Wp @ e_p)
+                        cost /= len(ok)
+                        pcost = prev[0] if prev is not None else cost
+                    if prev is not None and cost > pcost:
                         # Levenberg-Marquardt: reject the step, damp more, retry from the last point
                         T_cw = prev[1]
                         lam *= 10.0
@@ -340,7 +371,8 @@ class Tracker:
                         # prior pose term: d e / d xi = I (left perturbation, small e)
                         Hm = Hm + Wp
                         g = g + Wp @ e_p
-                    prev = (cost, T_cw.copy(), Hm, g)
+                    pterm = 0.5 * float(e_p @ Wp @ e_p) / len(ok) if Wp is not None else 0.0
+                    prev = (cost, T_cw.copy(), Hm, g, cvec, pterm)
                     lam = max(lam / 3.0, cfg.gn_damping)
                     if _k >= n_it:
                         break
