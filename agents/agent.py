@@ -98,6 +98,7 @@ class SlamAgent:
         self._worker: threading.Thread | None = None
         self._queue: list[Keyframe] = []
         self._stop = False
+        self._snapshot = None  # threaded mapping: the map tracking renders (published per step)
 
     # ---------------------------------------------------------------- accessors
 
@@ -154,8 +155,9 @@ class SlamAgent:
             with self.timer("mapping"), self._lock:
                 self.mapper.add_keyframe(kf, optimize=False)
                 self._queue.append(kf)
+                self._publish()
+                self._set_last_kf(kf)
             self._start_worker()
-            self._set_last_kf(kf)
             return
         with self.timer("mapping"):
             self.mapper.add_keyframe(kf, optimize=True)
@@ -180,12 +182,17 @@ class SlamAgent:
                         self._worker = None
                         return
                     self._queue.pop(0)
-                for _ in range(self.cfg.mapping.iterations_per_keyframe):
-                    with self._lock, self.timer("mapping_thread"):
-                        self.mapper.optimize(1)
+                # the keyframe's whole schedule in one call (coarse-to-fine, one BA pose optimiser),
+                # as in the synchronous mode; tracking renders the published snapshot meanwhile
+                with self._lock, self.timer("mapping_thread"):
+                    self.mapper.optimize(self.cfg.mapping.iterations_per_keyframe, step_hook=self._publish)
 
         self._worker = threading.Thread(target=loop, name="cgsim-mapper", daemon=True)
         self._worker.start()
+
+    def _publish(self) -> None:
+        """Snapshot the map for the tracking thread (a detached copy: Adam updates in place)."""
+        self._snapshot = self.mapper.gmap.detach().clone()
 
     def finish(self) -> None:
         """Wait for background mapping and run the optional final refinement over all keyframes."""
@@ -220,11 +227,19 @@ class SlamAgent:
             if self.cfg.tracking.depth_every_frame:
                 with self.timer("depth"):
                     depth_est = self._estimate_depth(frame, gt)
-            with self.timer("tracking"), self._lock:
-                res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
-                                         None if depth_est is None else depth_est.depth,
-                                         use_prior=self._inertial_prior(frame),
-                                         depth_bias=self.mapper.render_depth_bias)
+            if self.cfg.mapping.threaded and self._snapshot is not None:
+                # no lock: the mapping thread keeps optimising while this frame is tracked
+                with self.timer("tracking"):
+                    res = self.tracker.track(self._snapshot, frame.rgb, T_prior,
+                                             None if depth_est is None else depth_est.depth,
+                                             use_prior=self._inertial_prior(frame),
+                                             depth_bias=self.mapper.render_depth_bias)
+            else:
+                with self.timer("tracking"), self._lock:
+                    res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
+                                             None if depth_est is None else depth_est.depth,
+                                             use_prior=self._inertial_prior(frame),
+                                             depth_bias=self.mapper.render_depth_bias)
             T = res.T_world_cam
             self.last_track = res
         with self.timer("keyframe_decision"):

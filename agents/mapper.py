@@ -354,8 +354,10 @@ class Mapper:
         gv = (m00 * q - m01 * p) / det
         return torch.sqrt(gu * gu + gv * gv) * 0.5 * intr.width
 
-    def optimize(self, iterations: int, keyframes: list[Keyframe] | None = None) -> float:
-        """Run ``iterations`` mapping steps over the window (or the given keyframes); returns the mean loss."""
+    def optimize(self, iterations: int, keyframes: list[Keyframe] | None = None, step_hook=None) -> float:
+        """Run ``iterations`` mapping steps over the window (or the given keyframes); returns the mean loss.
+
+        ``step_hook()`` is called after every step (the threaded agent publishes a map snapshot)."""
         from cgsim.splat.densify import densify_and_prune, prune
 
         if len(self.gmap) == 0 or iterations <= 0:
@@ -420,6 +422,8 @@ class Mapper:
                     self.gmap = opt.remap(res.gmap, res.source_index, res.fresh)
                     self._dstats.reset(len(self.gmap))
                     self.stats.pruned += res.n_pruned
+            if step_hook is not None:
+                step_hook()
         # fold the BA updates into the keyframe poses: T_cam_world' = exp(delta) T_cam_world
         for kf in win:
             pp = pose_params.get(id(kf))

@@ -246,6 +246,8 @@ class Tracker:
 
         from cgsim.geometry import se3_log
 
+        from .fastops import gn_photometric_system
+
         cfg = self.cfg
         gray_full = to_gray(rgb)
         T_cw = se3_inverse(np.asarray(T_init, dtype=np.float64))
@@ -295,51 +297,38 @@ class Tracker:
                 for _k in range(n_it + 3):
                     T_rel = T_cw @ se3_inverse(T_cw_t)
                     e_p = se3_log(T_cw @ T_wc_prior) if prior_w is not None else None
-                    X = X_t @ T_rel[:3, :3].T + T_rel[:3, 3]
-                    zc = X[:, 2]
-                    ok = zc > 1e-3
-                    izs = 1.0 / np.where(ok, zc, 1.0)
-                    u = fx * X[:, 0] * izs + cx
-                    v = fy * X[:, 1] * izs + cy
-                    ok &= (u >= 0.5) & (u <= intr.width - 1.5) & (v >= 0.5) & (v <= intr.height - 1.5)
-                    if ok.sum() < 12:
+                    # one fused pass (agents/fastops.py): warp, sample, Huber, normal equations
+                    Hm, g, n_ok, hsum, absr_sum, wr2, wsum, hub_all = gn_photometric_system(
+                        X_t, I_t, T_rel, intr, obs, gx, gy, cfg.gn_huber_delta, point_cost=True)
+                    if n_ok < 12:
                         if prev is not None:
                             T_cw = prev[1]
                         break
-                    Xo = X[ok]
-                    mapx = u[ok].astype(np.float32)[None, :]
-                    mapy = v[ok].astype(np.float32)[None, :]
-                    I_w = cv2.remap(obs, mapx, mapy, cv2.INTER_LINEAR)[0].astype(np.float64)
-                    r = I_w - I_t[ok]
-                    absr = np.abs(r)
+                    ok = np.isfinite(hub_all)
                     hd = cfg.gn_huber_delta
-                    # Huber cost per template point; points that left the image count as outliers
-                    w = np.minimum(1.0, hd / np.maximum(absr, 1e-12))
                     if prior_w is not None and Wp is None:
                         # photometric noise variance: Huber-weighted mean squared residual
-                        sig2 = float(np.clip((w * r * r).sum() / max(w.sum(), 1e-9), 1e-4, hd * hd))
+                        sig2 = float(np.clip(wr2 / max(wsum, 1e-9), 1e-4, hd * hd))
                         Wp = np.diag(prior_w * sig2 * cfg.gn_prior_pixel_correlation)
-                    hub = np.where(absr <= hd, 0.5 * r * r, hd * (absr - 0.5 * hd))
                     if cfg.gn_common_cost:
                         # compare costs on the points inside the image at both poses: counting the
                         # points that leave the image as outliers penalises forward motion (the
                         # floor leaves through the bottom edge) and biased tracked steps short
-                        cvec = np.full(len(ok), np.nan)
-                        cvec[ok] = hub
+                        cvec = hub_all
                         if prev is not None:
                             both = np.isfinite(prev[4]) & ok
                             nb = max(int(both.sum()), 1)
                             cost = float(cvec[both].sum()) / nb
                             pcost = float(prev[4][both].sum()) / nb
                         else:
-                            cost = pcost = float(hub.sum()) / max(len(hub), 1)
+                            cost = pcost = hsum / max(n_ok, 1)
                         if Wp is not None:
                             cost += 0.5 * float(e_p @ Wp @ e_p) / len(ok)
                             if prev is not None:
                                 pcost += prev[5]
                     else:
                         cvec = None
-                        cost = hub.sum() + 0.5 * hd * hd * (len(ok) - ok.sum())
+                        cost = hsum + 0.5 * hd * hd * (len(ok) - n_ok)
                         if Wp is not None:
                             cost += 0.5 * float(e_p @ Wp @ e_p)
                         cost /= len(ok)
@@ -353,20 +342,7 @@ class Tracker:
                         xi = -np.linalg.solve(prev[2] + lam * np.diag(np.diag(prev[2]) + 1e-9), prev[3])
                         T_cw = se3_exp(xi) @ T_cw
                         continue
-                    gxs = cv2.remap(gx, mapx, mapy, cv2.INTER_LINEAR)[0].astype(np.float64)
-                    gys = cv2.remap(gy, mapx, mapy, cv2.INTER_LINEAR)[0].astype(np.float64)
-                    x, y, zz = Xo[:, 0], Xo[:, 1], Xo[:, 2]
-                    iz = izs[ok]
-                    # d r / d X' (1x3) = [gx fx / z, gy fy / z, -(gx fx x + gy fy y) / z^2]
-                    a = gxs * fx * iz
-                    b = gys * fy * iz
-                    c = -(a * x + b * y) * iz
-                    # d X' / d xi = [I | -[X']x]  ->  J = [a, b, c, y c - z b, z a - x c, x b - y a]
-                    J = np.stack([a, b, c, y * c - zz * b, zz * a - x * c, x * b - y * a], -1)
-                    loss = float(np.mean(absr))
-                    Jw = J * w[:, None]
-                    Hm = Jw.T @ J
-                    g = Jw.T @ r
+                    loss = absr_sum / n_ok
                     if Wp is not None:
                         # prior pose term: d e / d xi = I (left perturbation, small e)
                         Hm = Hm + Wp
