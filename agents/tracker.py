@@ -328,7 +328,7 @@ class Tracker:
                                 pcost += prev[5]
                     else:
                         cvec = None
-                        cost = hsum + 0.5 * hd * hd * (len(ok) - n_ok)
+                        cost = hsum  # the kernel already adds 0.5 hd^2 per point that left the image
                         if Wp is not None:
                             cost += 0.5 * float(e_p @ Wp @ e_p)
                         cost /= len(ok)

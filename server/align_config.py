@@ -90,7 +90,7 @@ class PoseGraphConfig:
     spread_gap_s: float = 1.5
     """A proposal within this many seconds of a found pair on both sides is not proposed again."""
     robust_scale: float = 3.0
-    """soft_l1 loss scale, in sigmas."""
+    """Cauchy loss scale (``f_scale``) of the pose graph, in sigmas."""
     max_iters: int = 30
     """Levenberg-Marquardt iterations at most."""
     gate_t_m: float = 2.0

@@ -50,7 +50,6 @@ def _waiter(channel):
 def load_align_config(path: str | Path):
     """server.align_config.AlignConfig from a JSON or YAML file of overrides (missing fields keep
     their defaults; nested sections are mappings). Raises ValueError naming the file and field."""
-    import dataclasses
     import json
 
     from .align_config import AlignConfig
@@ -70,26 +69,15 @@ def load_align_config(path: str | Path):
         except yaml.YAMLError as exc:
             raise ValueError(f"align config {p}: neither JSON nor YAML ({exc})") from None
     d = d or {}
+    if not isinstance(d, dict):
+        raise ValueError(f"align config {p}: top level: expected a mapping, got {d!r}")
+    # the same coercion and checks as a mission's align section (MissionSpec.align_config)
+    from agents.config import ConfigError, from_dict
 
-    def build(cls, values, prefix):
-        if not isinstance(values, dict):
-            raise ValueError(f"align config {p}: {prefix or 'top level'}: expected a mapping, got {values!r}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        kw = {}
-        for k, v in values.items():
-            if k not in fields:
-                raise ValueError(f"align config {p}: unknown field {prefix}{k} (known: {', '.join(sorted(fields))})")
-            f = fields[k]
-            default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
-            if dataclasses.is_dataclass(default) and isinstance(v, dict):
-                v = build(type(default), v, f"{prefix}{k}.")
-            kw[k] = v
-        try:
-            return cls(**kw)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"align config {p}: {prefix or cls.__name__}: {exc}") from None
-
-    return build(AlignConfig, d, "")
+    try:
+        return from_dict(AlignConfig, d)
+    except (ConfigError, TypeError, ValueError) as exc:
+        raise ValueError(f"align config {p}: {exc}") from None
 
 
 def serve(args: argparse.Namespace) -> int:

@@ -121,7 +121,10 @@ class ImpairedChannel:
         return len(self._held)
 
     def __getattr__(self, name):  # address, peers, close, _sock ... of the wrapped channel
-        return getattr(self.inner, name)
+        inner = self.__dict__.get("inner")
+        if inner is None:  # during construction or unpickling: no recursion through self.inner
+            raise AttributeError(name)
+        return getattr(inner, name)
 
 
 # ------------------------------------------------------------------------------ file format

@@ -199,17 +199,19 @@ class RttEstimator:
     """
 
     __slots__ = ("srtt", "rttvar", "rto", "min_rtt", "samples", "min_rto", "max_rto", "backoff", "max_backoff",
-                 "_next_backoff")
+                 "factor", "_next_backoff")
 
-    def __init__(self, initial_rto: float, min_rto: float, max_rto: float, max_backoff: float = 4.0) -> None:
+    def __init__(self, initial_rto: float, min_rto: float, max_rto: float, max_backoff: float = 4.0,
+                 factor: float = 2.0) -> None:
         self.srtt: float | None = None
         self.rttvar = 0.0
-        self.rto = float(initial_rto)
+        self.rto = min(max(float(initial_rto), float(min_rto)), float(max_rto))  # clamped from the start
         self.min_rtt = math.inf
         self.samples = 0
         self.min_rto, self.max_rto = float(min_rto), float(max_rto)
         self.backoff = 1.0  # RFC 6298 (5.5): doubled per timeout, kept until a valid sample (5.7)
         self.max_backoff = float(max_backoff)
+        self.factor = float(factor)  # ReliableConfig.backoff
         self._next_backoff = -math.inf
 
     @property
@@ -221,7 +223,7 @@ class RttEstimator:
         """A retransmission timeout fired on this path: double the backoff (at most once per
         effective RTO, however many transfers share the path), up to ``max_backoff``."""
         if now >= self._next_backoff:
-            self.backoff = min(self.max_backoff, 2.0 * self.backoff)
+            self.backoff = min(self.max_backoff, self.factor * self.backoff)
             self._next_backoff = now + self.effective_rto
 
     def sample(self, r: float) -> None:
@@ -326,7 +328,8 @@ class ReliableEndpoint:
         e = self._rtt.get(peer)
         if e is None:
             e = self._rtt[peer] = RttEstimator(self.config.initial_rto_s, self.config.min_rto_s, self.config.max_rto_s,
-                                               self.config.backoff ** self.config.max_backoff_steps)
+                                               self.config.backoff ** self.config.max_backoff_steps,
+                                               factor=self.config.backoff)
         return e
 
     def send(self, message, dst: int, *, reliable: bool | None = None, message_id: int | None = None,
@@ -559,7 +562,7 @@ class ReliableEndpoint:
                     r = None
                     if entry[1] == 1:  # Karn: only unambiguous samples
                         r = now - entry[0]
-                    elif entry[1] == 2 and now - entry[0] < 0.8 * est.min_rtt:
+                    elif entry[1] == 2 and math.isfinite(est.min_rtt) and now - entry[0] < 0.8 * est.min_rtt:
                         # Acked sooner after the retransmission than any round trip ever took:
                         # the ack is the first copy's, so the timeout was spurious (the fragment
                         # sat in a queue) and now - first send is an unambiguous sample (as

@@ -98,6 +98,8 @@ def remerge_run(run_dir: str | Path, out_dir: str | Path, config=None, merge=Non
     from server.merge import GlobalMap
 
     run_dir, out = Path(run_dir).resolve(), Path(out_dir)
+    if out.resolve() == run_dir:
+        raise ValueError(f"remerge: out_dir must differ from the run folder {run_dir} (it would replace its agents/)")
     out.mkdir(parents=True, exist_ok=True)
     for name in ("agents", "gt", "run.json"):
         dst = out / name

@@ -18,7 +18,7 @@ def _send_and_collect(seed: int, cfg: LinkConfig, n: int = 300):
         for i in range(n):
             sent_at[i] = time.monotonic()
             tx.send(i.to_bytes(4, "little"), SERVER_ID)
-        t_end = time.monotonic() + 1.0 + cfg.latency_s
+        t_end = time.monotonic() + 4.0 + cfg.latency_s  # generous: a loaded 2-core machine
         while time.monotonic() < t_end and (tx.held or len(got) < n):
             tx.poll(0.0)
             for _, d in rx.poll(0.0):
@@ -48,7 +48,7 @@ def test_unimpaired_destination_passes_straight_through():
     tx = ImpairedChannel(tx_udp, 3, {}, seed=0)  # no config for the server, no default
     try:
         tx.send(b"hello", SERVER_ID)
-        deadline = time.monotonic() + 1.0
+        deadline = time.monotonic() + 4.0
         out = []
         while not out and time.monotonic() < deadline:
             out = rx.poll(0.0)

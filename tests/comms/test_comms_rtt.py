@@ -71,3 +71,38 @@ def test_rto_is_clamped():
     e.sample(0.2)
     assert (e.srtt, e.rttvar) == pytest.approx((0.1125, 0.0625))  # (2.3): RTTVAR first, then SRTT
     assert e.rto == pytest.approx(0.1125 + 4 * 0.0625)
+
+
+class _DropFirst:
+    """A channel that loses the first ``n`` datagrams it is asked to send."""
+
+    def __init__(self, inner, n: int):
+        self.inner, self.left = inner, n
+
+    def send(self, data, dst):
+        if self.left > 0:
+            self.left -= 1
+            return
+        self.inner.send(data, dst)
+
+    def __getattr__(self, name):
+        return getattr(self.__dict__["inner"], name)
+
+
+def test_a_lost_first_window_gives_no_sample_from_the_retransmission():
+    # Before any valid sample min_rtt is infinite; the retransmitted fragments' acks must not be
+    # read as a (timeout-inflated) round trip just because they came "sooner than min_rtt".
+    clock = ManualClock()
+    net = SimulatedNetwork(clock, seed=1)
+    net.set_link(SERVER_ID, 1, LinkConfig(latency_s=0.010))
+    net.set_link(1, SERVER_ID, LinkConfig(latency_s=0.010))
+    srv = ReliableEndpoint(SERVER_ID, _DropFirst(net.endpoint(SERVER_ID), 2), KEY, clock)
+    ag = ReliableEndpoint(1, net.endpoint(1), KEY, clock)
+    srv.send(KeyframeEncoding(0, 0, 0.0, np.ones(1024)), 1)  # both of its 2 datagrams are lost
+    while srv.pending_transfers and clock.now < 5.0:
+        clock.advance(0.001)
+        srv.poll()
+        ag.poll()
+    assert srv.pending_transfers == 0  # delivered by retransmission
+    e = srv.rtt_estimate(1)
+    assert e.samples == 0 or e.srtt < 0.05, (e.samples, e.srtt)  # no 0.3 s "sample" from the timeout

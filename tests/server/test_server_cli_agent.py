@@ -19,6 +19,20 @@ def _cgsim(*args):
     return [sys.executable, "-m", "cgsim.cli.main", *args]
 
 
+
+def _readline(proc, timeout_s: float) -> str:
+    """The process's first stdout line, or a clear failure (not a hang) if it stalls."""
+    import threading
+
+    box: list[str] = []
+    t = threading.Thread(target=lambda: box.append(proc.stdout.readline()), daemon=True)
+    t.start()
+    t.join(timeout_s)
+    if not box:
+        proc.kill()
+        raise AssertionError(f"no line from the server within {timeout_s} s")
+    return box[0]
+
 def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
     env.setdefault("MUJOCO_GL", "egl")
@@ -37,7 +51,7 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
                                   "--merge", "none", "--log-level", "WARNING"),
                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        line = srv.stdout.readline()
+        line = _readline(srv, timeout_s=120)
         assert "listening on" in line, (line, srv.stderr.read() if srv.poll() is not None else "")
         addr = line.strip().rsplit(" ", 1)[-1]
         out = tmp_path / "agent"
@@ -51,7 +65,12 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
         assert srv.poll() is None  # the server kept running
     finally:
         srv.send_signal(signal.SIGTERM)
-        rc = srv.wait(timeout=60)
+        try:
+            rc = srv.wait(timeout=60)
+        except subprocess.TimeoutExpired:  # never leave a server behind
+            srv.kill()
+            srv.wait()
+            raise
     assert rc == 0
     stored = state / "submaps" / "agent00_submap000000.cgsm"
     assert stored.is_file() and stored.stat().st_size == summary["submap_bytes"]

@@ -90,7 +90,8 @@ def test_submaps_arrive_byte_exact_at_50_percent_loss(tmp_path):
     s = merge.submaps[0]
     assert s.images.shape == (3, 48, 64, 3) and s.T_submap_cam.shape == (3, 4, 4)
     assert np.allclose(np.linalg.norm(s.encodings, axis=1), 1.0, atol=1e-3)
-    assert w.server.endpoint.stats.rejected == 0 or True  # loss drops packets; nothing is forged
+    # loss drops packets but forges nothing: no datagram fails authentication
+    assert w.server.endpoint.stats.rejected_auth == 0
     # the completing Ack can need several probes at 50 % loss each way (each gets through 3 in 8)
     w.run(20.0, until=lambda: all(c.upload_done(0) for c in w.clients.values()))
     assert all(c.upload_done(0) for c in w.clients.values())

@@ -129,5 +129,5 @@ def test_align_config_file_overrides_nested_fields_and_names_bad_ones(tmp_path):
     y.write_text("render_iters: 2\ncandidates:\n  feature: orb\n")
     assert load_align_config(y).candidates.feature == "orb"
     p.write_text(json.dumps({"candidates": {"top_kk": 7}}))
-    with pytest.raises(ValueError, match="unknown field candidates.top_kk"):
+    with pytest.raises(ValueError, match="unknown config field candidates.top_kk"):
         load_align_config(p)
