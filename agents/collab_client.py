@@ -188,8 +188,12 @@ class CollabClient:
         self._outbox.append(msg)
 
     def send_encoding(self, keyframe_id: int, timestamp: float, descriptor: np.ndarray,
-                      quantization: str = "float16") -> None:
-        """Queue a keyframe's descriptor [D] (fixed size; L2-normalised on construction)."""
+                      quantization: str = "int8") -> None:
+        """Queue a keyframe's descriptor [D] (fixed size; L2-normalised on construction).
+
+        int8 by default: 996 B instead of 1968 B for the 976-d VLAD v3 vector, one datagram
+        instead of two, and the same place-recognition precision to three decimals
+        (docs/place_recognition.md)."""
         self._queue(KeyframeEncoding(self.agent_id, int(keyframe_id), float(timestamp),
                                      np.asarray(descriptor, dtype=np.float32), quantization))
 

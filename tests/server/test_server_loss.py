@@ -37,7 +37,7 @@ def _mission_like_run(link: LinkConfig, seed: int, state_dir, reliable: Reliable
     for aid in (1, 2):
         c = w.add_agent(aid, K_MID, reliable=reliable)
         for j in range(30):  # 1024-d float16: two datagrams per encoding
-            c.send_encoding(1000 * aid + j, 0.1 * j, unit(rng, 1024))
+            c.send_encoding(1000 * aid + j, 0.1 * j, unit(rng, 1024), quantization="float16")
             T = np.eye(4)
             T[0, 3] = 0.01 * j
             c.send_pose(0, 1000 * aid + j, 0.1 * j, T)
@@ -119,7 +119,7 @@ def test_upload_behind_a_bandwidth_cap_does_not_collapse_into_retransmissions(tm
     for aid in (0, 1):
         c = w.add_agent(aid, K_MID)
         for j in range(37):
-            c.send_encoding(1000 * aid + j, 0.1 * j, unit(rng, 1024))
+            c.send_encoding(1000 * aid + j, 0.1 * j, unit(rng, 1024), quantization="float16")
     w.run(30.0, until=lambda: all(c.idle for c in w.clients.values()))
     maps = {aid: tiny_submap(aid, 0, k=24, seed=aid, intr=K_MID, image_noise=True) for aid in (0, 1)}
     for aid, c in w.clients.items():

@@ -85,7 +85,8 @@ def test_server_process_over_udp_exchanges_encodings_collects_a_submap_and_exits
     reg = json.loads((state / "registry.json").read_text())
     assert set(reg["registry"]["agents"]) == {"1", "2"}
     assert reg["registry"]["agents"]["2"]["intrinsics"][:2] == [K_OTHER.width, K_OTHER.height]
-    assert (state / "encodings.log").stat().st_size > 4 * 256
+    # all 4 encodings persisted: each holds at least its 128 int8 values and their f32 scale
+    assert (state / "encodings.log").stat().st_size > 4 * (128 + 4)
     assert json.loads((state / "endpoint.json").read_text())["sequence_ceiling"] > 0
 
 
