@@ -248,7 +248,13 @@ class SlamAgent:
             if depth_est is None:
                 with self.timer("depth"):
                     depth_est = self._estimate_depth(frame, gt)
-            kf = Keyframe(frame.index, float(frame.t), T.copy(), np.asarray(frame.rgb),
+            rgb = np.asarray(frame.rgb)
+            gain = 1.0 if first else float(getattr(res, "exposure_gain", 1.0))
+            if gain != 1.0 and self.cfg.tracking.exposure_compensation:
+                # the map keeps one exposure: insert the keyframe at the map's (tracking.exposure_compensation)
+                rgb = np.clip(rgb.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8) if rgb.dtype == np.uint8 \
+                    else np.clip(rgb * gain, 0.0, 1.0).astype(rgb.dtype)
+            kf = Keyframe(frame.index, float(frame.t), T.copy(), rgb,
                           np.asarray(depth_est.depth, dtype=np.float32), depth_est.confidence)
             self._insert_keyframe(kf)
             T = kf.T_world_cam.copy()  # local BA may have refined it

@@ -93,6 +93,26 @@ class TrackingConfig:
     gn_damping: float = 1e-4
     """Gauss-Newton: Levenberg-Marquardt damping relative to the Hessian diagonal (ours)."""
 
+    exposure_compensation: bool = True
+    """Gauss-Newton: estimate a global exposure gain of each frame against the model rendered at
+    the prior (ratio of mean intensities over the template's opaque pixels, clamped to
+    [``exposure_gain_min``, ``exposure_gain_max``]), track the gain-corrected image, and insert
+    keyframes gain-corrected so the map's colours keep one exposure (ours; the paper has no
+    photometric calibration). Auto-exposure steps otherwise read as motion: hall slow-straight
+    with the harsh auto-exposure knob alone drifted to 41 cm (clean 4 cm)."""
+
+    exposure_deadband: float = 0.05
+    """A gain within this relative distance of 1 is taken as 1 (ours): the mean-ratio estimate
+    is biased by a few per cent by the prior's pose error and disocclusions, which on an
+    unchanged exposure would only add noise (a 2.7 cm offset on a 64x48 test frame gave 7.6 vs
+    3.7 mm without the dead band)."""
+
+    exposure_gain_min: float = 0.25
+    """Smallest exposure gain accepted (ours)."""
+
+    exposure_gain_max: float = 4.0
+    """Largest exposure gain accepted (ours)."""
+
     gn_common_cost: bool = True
     """Gauss-Newton: the Levenberg-Marquardt step test compares the Huber cost of the old and new
     pose on the template points inside the image at both (ours). The old test counted points

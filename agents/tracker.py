@@ -52,6 +52,8 @@ class TrackResult:
     iterations: int
     renders: int
     converged: bool
+    exposure_gain: float = 1.0
+    """Gain that maps this frame's intensities onto the map's (``tracking.exposure_compensation``)."""
 
 
 def to_gray(rgb: np.ndarray) -> np.ndarray:
@@ -129,7 +131,7 @@ class Tracker:
         if (not np.all(np.isfinite(res.T_world_cam)) or dev > self.cfg.max_prior_deviation_m
                 or rdev > self.cfg.max_prior_deviation_rad):
             return TrackResult(np.asarray(T_init, dtype=np.float64).copy(), res.loss, res.iterations,
-                               res.renders, False)
+                               res.renders, False, res.exposure_gain)
         return res
 
     # ------------------------------------------------------------------ adam (paper)
@@ -260,11 +262,16 @@ class Tracker:
         n_levels = max(cfg.gn_levels, 1)
         intr0 = self._level_intrinsics(cfg.downscale)
         obs_pyr = {}
+        gain = 1.0
         for pass_ in range(max(cfg.gn_renders, 1)):
             tmpl = self._template(gmap, T_cw, intr0)
             if depth_scale != 1.0:
                 tmpl = (tmpl[0], tmpl[1] * np.float32(depth_scale), tmpl[2])
             renders += 1
+            if pass_ == 0 and cfg.exposure_compensation:
+                gain = self._exposure_gain(gray_full, tmpl[0], tmpl[2])
+                if gain != 1.0:
+                    gray_full = (gray_full * np.float32(gain)).astype(np.float32)
             T_cw_t = T_cw.copy()
             pyr = [tmpl]
             for _ in range(1, n_levels):
@@ -363,4 +370,18 @@ class Tracker:
                     if np.linalg.norm(xi) < cfg.gn_min_update:
                         converged = True
                         break
-        return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged)
+        return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged, gain)
+
+    def _exposure_gain(self, gray_full: np.ndarray, t_gray: np.ndarray, t_m: np.ndarray) -> float:
+        """Global gain g with g * frame ~ model over the template's opaque pixels: the ratio of
+        their mean intensities. A mean over a region barely changes under the small pose error
+        of the prior (unlike per-pixel ratios), so this needs no alignment first."""
+        if t_m.sum() < 0.05 * t_m.size:
+            return 1.0
+        obs = gray_full if gray_full.shape == t_gray.shape else resize_image(gray_full, t_gray.shape[1],
+                                                                             t_gray.shape[0])
+        mo, mt = float(obs[t_m].mean()), float(t_gray[t_m].mean())
+        if not (mo > 1e-3 and np.isfinite(mt) and mt > 1e-3):
+            return 1.0
+        g = float(np.clip(mt / mo, self.cfg.exposure_gain_min, self.cfg.exposure_gain_max))
+        return 1.0 if abs(g - 1.0) <= self.cfg.exposure_deadband else g

@@ -125,3 +125,20 @@ def test_gauss_newton_prior_term(scene):
     T_far = T_A @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.2]))
     res = Tracker(cfg, INTR).track(g, rgb, T_far)
     assert _errors(res.T_world_cam, T_far)[1] < np.rad2deg(0.1) + 1e-6
+
+
+def test_gauss_newton_compensates_a_global_exposure_change(scene):
+    # an auto-exposure step darkens the frame by 40 %: the gain is estimated against the model
+    # and the pose is recovered as from the unchanged frame (tracking.exposure_compensation)
+    g, rgb = scene
+    dark = (rgb.astype(np.float32) * 0.6).round().astype(np.uint8)
+    T0 = T_A @ se3_exp(np.array([0.01, -0.008, 0.005, 0.005, -0.004, 0.006]))
+    res = Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR).track(g, dark, T0)
+    assert res.exposure_gain == pytest.approx(1 / 0.6, rel=0.05)
+    et, er = _errors(res.T_world_cam, T_A)
+    ref = Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR).track(g, rgb, T0)
+    et0, _ = _errors(ref.T_world_cam, T_A)
+    assert ref.exposure_gain == 1.0  # inside the dead band: unchanged frames are not touched
+    assert et < max(2 * et0, 3e-3) and er < 0.15, (et, er, et0)
+    off = Tracker(TrackingConfig(method="gauss_newton", downscale=1, exposure_compensation=False), INTR)
+    assert off.track(g, dark, T0).exposure_gain == 1.0
