@@ -47,9 +47,10 @@ def test_registry_is_extensible():
         ABLATIONS.pop("seed-twice")
 
 
-def test_ray_missing_is_a_clear_error(tmp_path):
-    if importlib.util.find_spec("ray") is not None:
-        pytest.skip("ray is installed")
+def test_ray_missing_is_a_clear_error(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "ray", None)  # "import ray" raises ImportError, installed or not
     with pytest.raises(SweepError, match="pip install ray"):
         run_sweep(["tiny"], 1, tmp_path, ray_address="auto")
 
