@@ -485,7 +485,7 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
     import time
 
     from cgsim.datasets import load_sequence
-    from cgsim.models.depth import get_depth_model
+    from cgsim.models.depth import depth_model_from_config
     from cgsim.models.encoder import get_encoder
 
     from .agent import SlamAgent
@@ -494,10 +494,7 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
     cfg = config or SlamConfig()
     cfg = cfg.replace(depth={"model": depth_model})
     seq = load_sequence(dataset_dir)
-    kw = dict(cfg.depth.options)
-    if cfg.depth.model == "simulated":
-        kw.setdefault("seed", cfg.depth.seed)
-    model = get_depth_model(cfg.depth.model, **kw)
+    model = depth_model_from_config(cfg.depth)
     agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, model)
     enc = get_encoder(encoder)
     dk = DynamicKeyframing(enc, match_threshold, base=(cfg.keyframe.min_interval, cfg.keyframe.max_interval))

@@ -154,7 +154,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     plus which models produced the result.
     """
     from cgsim.datasets import load_sequence, write_tum_trajectory
-    from cgsim.models.depth import get_depth_model
+    from cgsim.models.depth import depth_model_from_config
 
     cfg = config or SlamConfig()
     if depth_model is not None:
@@ -164,13 +164,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     seq = load_sequence(dataset_dir)
-    kw = dict(cfg.depth.options)
-    if cfg.depth.model == "simulated":
-        kw.setdefault("seed", cfg.depth.seed)
-    if cfg.depth.model in ("depth-pro", "depth-anything-v2"):
-        kw.setdefault("path", cfg.depth.path)
-        kw.setdefault("device", cfg.depth.device)
-    model = get_depth_model(cfg.depth.model, **kw)
+    model = depth_model_from_config(cfg.depth)
     save_config(cfg, out / "config.yaml")
 
     agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, model, motion_prior=cfg.motion_prior.kind)

@@ -379,18 +379,6 @@ class _Interrupt:
             signal.signal(signal.SIGINT, self._old)
 
 
-def _depth_model(spec: MissionSpec, cfg):
-    from cgsim.models.depth import get_depth_model
-
-    kw = dict(cfg.depth.options)
-    if cfg.depth.model == "simulated":
-        kw.setdefault("seed", cfg.depth.seed)
-    if cfg.depth.model in ("depth-pro", "depth-anything-v2"):
-        kw.setdefault("path", cfg.depth.path)
-        kw.setdefault("device", cfg.depth.device)
-    return get_depth_model(cfg.depth.model, **kw)
-
-
 class _MergeStage:
     """GlobalMapStage(run_dir) with wall-clock accounting of the alignment + merge."""
 
@@ -421,6 +409,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
     """
     from agents.collab_client import CollabClient, make_agent_endpoint
     from cgsim.comms import SERVER_ID, ManualClock, SimulatedNetwork
+    from cgsim.models.depth import depth_model_from_config
     from server.runtime import CollabServer, ServerConfig, make_endpoint
 
     t_wall = time.perf_counter()
@@ -434,7 +423,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
     timings["world_setup_s"] = time.perf_counter() - t0
     cfg = spec.slam_config()
     encoder, enc_info = make_encoder(spec)
-    depth_model = _depth_model(spec, cfg)
+    depth_model = depth_model_from_config(cfg.depth)
 
     clock = ManualClock()
     net = SimulatedNetwork(clock, seed=spec.seed, default=spec.network.link_config("*", "up"))

@@ -327,7 +327,8 @@ def agent_main(argv: list[str] | None = None) -> int:
     from cgsim.cli.server_cmd import load_key_file
     from cgsim.comms import SERVER_ID, UdpEndpoint
     from cgsim.datasets import load_sequence
-    from cgsim.mission.deterministic import AgentLoop, _depth_model, make_encoder, peak_rss_mib, write_agent_outputs
+    from cgsim.mission.deterministic import AgentLoop, make_encoder, peak_rss_mib, write_agent_outputs
+    from cgsim.models.depth import depth_model_from_config
 
     stop = {"flag": False}
 
@@ -340,7 +341,7 @@ def agent_main(argv: list[str] | None = None) -> int:
     spec = load_mission(run_dir / "mission.yaml")
     cfg = spec.slam_config()
     encoder, enc_info = make_encoder(spec)
-    depth_model = _depth_model(spec, cfg)
+    depth_model = depth_model_from_config(cfg.depth)
     seq = load_sequence(args.dataset)
     host, _, port = args.connect.rpartition(":")
     udp = UdpEndpoint(peers={SERVER_ID: (host, int(port))})

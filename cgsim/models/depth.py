@@ -29,6 +29,7 @@ __all__ = [
     "register_depth_model",
     "depth_model_names",
     "depth_metrics",
+    "depth_model_from_config",
 ]
 
 
@@ -254,6 +255,19 @@ def get_depth_model(name: str, **kw) -> DepthEstimator:
     if name not in _REGISTRY:
         raise KeyError(f"unknown depth model {name!r}; known: {', '.join(depth_model_names())}")
     return _REGISTRY[name](**kw)
+
+
+def depth_model_from_config(depth) -> DepthEstimator:
+    """The depth model an agent's ``depth`` config section names (agents.config.DepthConfig or
+    anything with ``model``, ``options``, ``seed``, ``path``, ``device``): its options, plus the
+    seed for ``simulated`` and the local path and device for the transformers models."""
+    kw = dict(depth.options)
+    if depth.model == "simulated":
+        kw.setdefault("seed", depth.seed)
+    if depth.model in ("depth-pro", "depth-anything-v2"):
+        kw.setdefault("path", depth.path)
+        kw.setdefault("device", depth.device)
+    return get_depth_model(depth.model, **kw)
 
 
 def _oracle(**kw) -> OracleDepth:

@@ -114,3 +114,15 @@ def test_transformers_tiny_random_depth_anything(tmp_path):
     est = m.estimate(np.random.default_rng(0).integers(0, 255, (24, 40, 3), dtype=np.uint8), K)
     assert est.depth.shape == (24, 40) and est.depth.dtype == np.float32
     assert np.all(np.isfinite(est.depth))
+
+
+def test_depth_model_from_config_passes_seed_and_the_local_path():
+    # the one place every runner (slam, mission, distributed, cgsim agent) builds its model
+    from agents.config import DepthConfig
+    from cgsim.models.depth import SimulatedDepth, depth_model_from_config
+    from cgsim.models.depth_transformers import DepthModelUnavailable
+
+    m = depth_model_from_config(DepthConfig(model="simulated", seed=3))
+    assert isinstance(m, SimulatedDepth)
+    with pytest.raises(DepthModelUnavailable, match="/no/such/dir"):
+        depth_model_from_config(DepthConfig(model="depth-pro", path="/no/such/dir"))
