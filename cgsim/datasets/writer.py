@@ -39,6 +39,30 @@ def encode_depth(depth: np.ndarray, scale: float = DEFAULT_DEPTH_SCALE) -> np.nd
     return q.astype(np.uint16)
 
 
+def depth_scale_for_range(max_depth_m: float) -> float:
+    """Depth PNG units per metre for a scene whose depths reach ``max_depth_m``.
+
+    TUM's 5000 (0.2 mm steps) stores at most 13.107 m. A larger scene (the hall, 24 x 34 x 9 m)
+    would lose every far wall to "no depth", and a map of the floor alone tracks badly, so such
+    a scene is written at 1000 units per metre (1 mm steps, up to 65.5 m: the millimetre
+    convention of ScanNet and Kinect recordings), or coarser if even that does not reach.
+    The scale is recorded in calib.yaml (``depth_scale``), which our reader honours; a TUM tool
+    that assumes 5000 must be given the recorded value (ORB-SLAM's ``DepthMapFactor``).
+    """
+    if not np.isfinite(max_depth_m) or max_depth_m <= 0:
+        raise ValueError(f"depth_scale_for_range: max_depth_m must be a positive number, got {max_depth_m!r}")
+    for scale in (DEFAULT_DEPTH_SCALE, 1000.0):
+        if max_depth_m <= _UINT16_MAX / scale:
+            return scale
+    return float(np.floor(_UINT16_MAX / max_depth_m * 10.0) / 10.0)
+
+
+def scene_depth_scale(model) -> float:
+    """:func:`depth_scale_for_range` of a compiled MuJoCo scene: its depths are bounded by the
+    diagonal of the scene's bounding box, twice ``model.stat.extent``."""
+    return depth_scale_for_range(2.0 * float(model.stat.extent))
+
+
 class DatasetWriter:
     """Write frames and IMU samples of one agent into ``dir`` (layout in docs/datasets.md).
 

@@ -75,7 +75,7 @@ def export_mission_datasets(spec: MissionSpec, out: Path, progress: bool = True)
         from cgsim.sim.export import export_dataset
 
         return export_dataset(groups[0][0], out, write_depth=True, progress=progress)
-    from cgsim.datasets.writer import DatasetWriter
+    from cgsim.datasets.writer import DatasetWriter, scene_depth_scale
     from cgsim.types import ImuNoise
 
     world = MissionWorld(spec)
@@ -85,7 +85,8 @@ def export_mission_datasets(spec: MissionSpec, out: Path, progress: bool = True)
             w = world.worlds[world.owner[i]]
             writers.append(DatasetWriter(out / a.name, w.intrinsics, w.T_cam_imu, w.imus[i].noise or ImuNoise.zero(),
                                          extra_calib={"scene": spec.scene, "fps": spec.fps, "seed": spec.seed,
-                                                      "imu_noise_on": a.imu_noise}))
+                                                      "imu_noise_on": a.imu_noise,
+                                                      "depth_scale": scene_depth_scale(w.model)}))
         for k in range(world.n_frames):
             for i, wr in enumerate(writers):
                 frame, gt = world.frame(i, k)

@@ -18,7 +18,7 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
     from tqdm import tqdm
 
     from cgsim import __version__
-    from cgsim.datasets.writer import DatasetWriter
+    from cgsim.datasets.writer import DatasetWriter, scene_depth_scale
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -36,6 +36,8 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
                 "fovy_deg": config.fovy_deg,
                 "imu_noise_on": config.imu_noise is not None and spec.imu_noise,
                 "cgsim_version": __version__,
+                # TUM's 5000 unless the scene is deeper than 13.1 m (docs/datasets.md)
+                "depth_scale": scene_depth_scale(world.model),
             }
             if spec.trajectory_file is not None:
                 extra["trajectory_file"] = str(spec.trajectory_file)

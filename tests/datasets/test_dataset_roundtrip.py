@@ -144,6 +144,26 @@ def test_depth_saturates_to_zero():
     assert encode_depth(np.array([65535 / 5000.0]))[0] == 65535   # the last representable depth
 
 
+def test_depth_scale_follows_the_scene_range(tmp_path):
+    from cgsim.datasets.writer import depth_scale_for_range
+
+    assert depth_scale_for_range(7.5) == 5000.0            # fits TUM's 13.107 m
+    assert depth_scale_for_range(43.2) == 1000.0           # the hall: millimetres, up to 65.5 m
+    s = depth_scale_for_range(200.0)
+    assert s < 1000.0 and 65535 / s >= 200.0
+    with pytest.raises(ValueError, match="max_depth_m"):
+        depth_scale_for_range(float("nan"))
+    # a far wall at 30 m survives a round trip at the recorded scale (it became 0 at 5000)
+    K = CameraIntrinsics.from_fov(W, H, 60.0)
+    d = np.full((H, W), 30.0, np.float32)
+    with DatasetWriter(tmp_path / "far", K, np.eye(4), ImuNoise(), extra_calib={"depth_scale": 1000.0}) as w:
+        w.add_frame(0.0, np.zeros((H, W, 3), np.uint8), d, np.eye(4))
+    seq = load_sequence(tmp_path / "far")
+    assert read_calib(tmp_path / "far" / "calib.yaml").depth_scale == 1000.0
+    np.testing.assert_allclose(seq.ground_truth(0).depth, d, atol=5e-4)
+    assert encode_depth(d)[0, 0] == 0
+
+
 def test_writer_rejects_bad_input(tmp_path):
     K = CameraIntrinsics.from_fov(W, H, 60.0)
     with DatasetWriter(tmp_path / "a", K, np.eye(4), ImuNoise()) as w:
