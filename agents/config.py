@@ -292,15 +292,22 @@ class MappingConfig:
     depth estimate unscaled instead of being clamped (ours): a disagreement that large (3 sigma of
     the simulated model's 5 % scale error) means the map or the tracked pose is wrong there.
     Off: with a 0.15 limit it made hall slow-straight 17.9 cm (4.1 cm off) and fast 146 cm."""
-    align_gain: float = 1.0
+    align_gain: float = 0.5
     """Fraction (in log scale) of the alignment factor applied (ours; 1 = full alignment to the map,
-    < 1 pulls the map scale back towards the depth model's metric average). 0.7 measured worse
-    on every case (office 2.25 vs 1.55 cm, hall fast 143 vs 84 cm), so 1."""
+    < 1 pulls the map scale back towards the depth model's metric average). Full alignment chains
+    the tracker's short-step bias into the map (on hall fast-straight every keyframe after the
+    13th wanted 0.75-0.95, the map shrank and the trajectory came out 8-13 % short); half keeps
+    most of the per-frame MDE scale noise out while the map stays anchored to the model's metric
+    average. Hall datasets with the walls in range (docs/datasets.md), simulated depth, 1.0 vs
+    0.5: fast 38.5 / 28.8 vs 21.7 / 10.2 cm (two depth seeds), square 34.6 / 29.2 vs 26.7 / 11.5,
+    slow 5.4 / 6.7 vs 5.9 / 3.7, office 1.4 / 1.5 vs 1.7 / 1.1, apartment tour 29.1 vs 16.7 (seed 1).
+    Before the far walls were stored, 0.7 had measured worse (hall fast 143 vs 84 cm)."""
     depth_min_m: float = 0.05
     """Depth estimates below this are treated as invalid when seeding (ours)."""
 
-    depth_max_m: float = 20.0
-    """Depth estimates above this are treated as invalid when seeding (ours)."""
+    depth_max_m: float = 40.0
+    """Depth estimates above this are treated as invalid when seeding (ours). 40 m keeps the
+    hall's far walls (its diagonal is 43 m); 20 m had cut them and left a floor-only map."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -325,6 +332,11 @@ class KeyframeConfig:
 
     covisibility_depth_tolerance: float = 0.1
     """A point counts as co-visible only if not occluded by more than this relative depth (ours)."""
+
+    min_map_coverage: float = 0.0
+    """Coverage-drop keyframes (ours): a tracked frame whose view the map covered less than this
+    (fraction of pixels in the tracking mask at the prior pose, gauss_newton) becomes a keyframe
+    even within ``s`` frames of the last one. 0 = off (the paper's rules only)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -126,8 +126,10 @@ class SimulatedDepthParams:
     min_depth_m: float = 0.05
     """Outputs are clipped to [min_depth_m, max_depth_m]."""
 
-    max_depth_m: float = 20.0
-    """Outputs are clipped to [min_depth_m, max_depth_m]."""
+    max_depth_m: float = 80.0
+    """Outputs are clipped to [min_depth_m, max_depth_m]. 80 m is the range of Depth Anything V2's
+    outdoor metric head (its indoor head stops at 20 m, which would turn the hall's far walls into
+    a confident wrong 20 m)."""
 
 
 class SimulatedDepth:
