@@ -8,11 +8,11 @@ map (``map.ply``) and ground truth (``gt/``), so the server's submaps can be reb
 without re-simulating: this is how the alignment ablations (pose graph on / off, stages) are
 measured on the same agents' outputs. Differences from the live server: the Gaussians come
 from ``map.ply`` (full precision, not the wire's compact encoding) and the keyframe
-encodings are recomputed from the keyframe images with the run's encoder *as it is now* (a
-deterministic function of the image; the tiny-image fallback when it cannot be loaded). Run
-folders do not store the live encodings: if the encoder or its codebook changed since the run,
-the candidate pairs, hence the alignment, differ from the live run's (seen on 14 Dec when the
-VLAD codebook changed mid-session).
+encodings are the live run's (``keyframes.npz`` ``encodings``, float32 before the wire's int8
+quantisation, so candidate scores can differ from the live server's in the last bits). Older run
+folders without them get encodings recomputed from the keyframe images with the run's encoder
+*as it is now* (the tiny-image fallback when it cannot be loaded): if the encoder or its codebook
+changed since the run, their candidate pairs, hence the alignment, differ from the live run's.
 Submaps are added in the live run's arrival order (``summary.json``: reference first,
 then merged, then pending), else in agent order.
 """
@@ -74,7 +74,10 @@ def load_run_submaps(run_dir: str | Path, with_gt: bool = True) -> list:
         intr = CameraIntrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2],
                                 width=int(cam["width"]), height=int(cam["height"]))
         rgb = kz["rgb"]
-        E = np.stack([np.asarray(enc.encode(im), dtype=np.float32).reshape(-1) for im in rgb])
+        if "encodings" in kz.files and len(kz["encodings"]) == len(rgb):
+            E = np.asarray(kz["encodings"], dtype=np.float32).copy()  # the live run's encodings
+        else:  # run folders written before 2026-12-14: recompute with the encoder as it is now
+            E = np.stack([np.asarray(enc.encode(im), dtype=np.float32).reshape(-1) for im in rgb])
         E /= np.maximum(np.linalg.norm(E, axis=1, keepdims=True), 1e-12)
         gt = None
         if with_gt:

@@ -323,11 +323,17 @@ def write_agent_outputs(loop: AgentLoop, run_dir: Path) -> dict:
     a.gmap.to_ply(d / "map.ply")
     kfs = a.keyframes
     K = loop.intrinsics
+    # the live keyframe encodings (before the wire's int8 quantisation), so an offline re-merge
+    # (cgsim.eval.remerge) ranks candidates as the live server did, even after the encoder changed
+    enc = [loop.kf_enc.get(k.index) for k in kfs]
+    extra = {}
+    if kfs and all(e is not None for e in enc):
+        extra["encodings"] = np.stack([np.asarray(e, dtype=np.float32).reshape(-1) for e in enc])
     np.savez_compressed(d / "keyframes.npz", index=np.array([k.index for k in kfs], dtype=np.int64),
                         t=np.array([k.t for k in kfs], dtype=np.float64),
                         rgb=np.stack([k.rgb for k in kfs]) if kfs else np.zeros((0, K.height, K.width, 3), np.uint8),
                         depth_est=np.stack([k.depth for k in kfs]).astype(np.float32) if kfs
-                        else np.zeros((0, K.height, K.width), np.float32))
+                        else np.zeros((0, K.height, K.width), np.float32), **extra)
     g = run_dir / "gt"
     g.mkdir(parents=True, exist_ok=True)
     if loop.gt_poses:

@@ -169,3 +169,22 @@ def test_ctrl_c_stops_cleanly_and_keeps_partial_results(tmp_path):
     assert 3 <= m["agents"]["agent_0"]["frames"] < total_frames(buf)
     assert (out / "agents" / "agent_0" / "trajectory.txt").is_file() and (out / "report.md").is_file()
     assert "Interrupted" in (out / "report.md").read_text()
+
+
+def test_run_folder_keeps_live_encodings_for_remerge(tiny_runs, monkeypatch):
+    """keyframes.npz stores the encodings the agent sent; the offline re-merge loads those, not
+    a recomputation with the encoder as it is now (which would differ after a codebook change)."""
+    import cgsim.eval.remerge as remerge
+
+    d = tiny_runs[1].run_dir
+    kz = np.load(d / "agents" / "agent_0" / "keyframes.npz")
+    assert "encodings" in kz.files and kz["encodings"].shape[0] == kz["rgb"].shape[0]
+    np.testing.assert_allclose(np.linalg.norm(kz["encodings"], axis=1), 1.0, atol=1e-4)
+
+    class _Broken:
+        def encode(self, rgb):
+            raise AssertionError("remerge recomputed an encoding the run folder stores")
+
+    monkeypatch.setattr(remerge, "_encoder", lambda facts: _Broken())
+    subs = {s.agent: s for s in remerge.load_run_submaps(d, with_gt=False)}
+    np.testing.assert_allclose(subs["agent_0"].encodings, kz["encodings"], atol=1e-6)
