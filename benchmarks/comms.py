@@ -1,12 +1,20 @@
 """Benchmark of cgsim.comms: codec throughput and reliable-transfer goodput vs loss.
 
     python benchmarks/comms.py [--size-mb 5] [--seeds 3] [--loss 0 0.1 0.3 0.5] [--json OUT]
+    python benchmarks/comms.py --cc [--cc-size-mb 1] [--seeds 3] [--json OUT]
 
 Part 1 times encode, decode and the full receive path (CRC + HMAC check + reassembly +
 decode) per message type, wall clock on this machine. Part 2 runs a reliable transfer of a
 random blob over a SimulatedNetwork (both directions lossy) and reports goodput in
 *simulated* time (what the protocol achieves on that link) and the wall-clock cost of
 simulating it. Prints a table; --json writes every number with seed, versions and machine.
+
+--cc (congestion control, docs/protocol.md "Congestion control") runs only part 3: a submap
+upload over a 50 KB/s link with a 128 kB drop-tail queue (20 ms one way, 5 ms jitter, the same
+loss both ways) while the agent sends a one-datagram keyframe encoding every 0.25 s, with
+ReliableConfig.congestion_control "bbr" and "off". Columns: upload time and goodput (simulated
+time), p50/p95 latency of the encodings sent during the upload (send to delivery), bytes
+retransmitted, queue drops, and the controller's final rate estimate.
 """
 
 from __future__ import annotations
@@ -145,6 +153,84 @@ def transfer_benchmarks(size, losses, seeds, link_kw, rcfg):
     return rows
 
 
+CC_LINKS = {
+    "lossless 50KB/s": dict(loss=0.0),
+    "30% loss 50KB/s": dict(loss=0.3),
+    "50% loss 50KB/s": dict(loss=0.5),
+}
+
+
+def cc_once(size, link: LinkConfig, seed, cc, enc_every=0.25, dt=0.002, max_s=900.0):
+    """One upload of ``size`` random bytes with encodings sent alongside; numbers in sim time."""
+    clock = ManualClock()
+    net = SimulatedNetwork(clock, seed=seed, default=link)
+    rcfg = ReliableConfig(congestion_control=cc)
+    agent = ReliableEndpoint(1, net.endpoint(1), KEY, clock, config=rcfg)
+    server = ReliableEndpoint(SERVER_ID, net.endpoint(SERVER_ID), KEY, clock, config=rcfg)
+    blob = np.random.default_rng(seed).bytes(size)
+    msg = Submap(1, 0, blob, (), np.zeros((0, 4, 4), np.float32), np.zeros(0), K, np.zeros((0, 0), np.float16))
+    mid = agent.send(msg, SERVER_ID)
+    rng = np.random.default_rng(seed + 1000)
+    sent_at, latency, ok = {}, {}, False
+    next_enc, k = 0.5, 0
+    t0 = time.perf_counter()
+    while clock.now < max_s:
+        if agent.transfer_status(mid, SERVER_ID).state == "sending" and clock.now >= next_enc:
+            sent_at[k] = clock.now  # int8 976-d: one datagram, as agents send them
+            agent.send(KeyframeEncoding(1, k, clock.now, rng.normal(size=976), "int8"), SERVER_ID)
+            k, next_enc = k + 1, next_enc + enc_every
+        clock.advance(dt)
+        agent.poll()
+        for r in server.poll():
+            if isinstance(r.message, KeyframeEncoding):
+                latency[r.message.keyframe_id] = clock.now - sent_at[r.message.keyframe_id]
+            else:
+                ok = r.message.gaussians == blob
+        if agent.pending_transfers == 0 and len(latency) == k:
+            break
+    st = agent.transfer_status(mid, SERVER_ID)
+    up = (st.finished if st.finished is not None else clock.now) - st.started
+    lat = np.array(sorted(latency.values())) if latency else np.array([np.nan])
+    ctl = agent.congestion(SERVER_ID)
+    link_up = net.link(1, SERVER_ID).stats
+    return {"ok": bool(ok and st.state == "done" and len(latency) == k), "upload_s": up,
+            "goodput_kBps": size / up / 1e3, "encodings": k,
+            "enc_p50_ms": float(np.percentile(lat, 50)) * 1e3, "enc_p95_ms": float(np.percentile(lat, 95)) * 1e3,
+            "retransmitted_kB": agent.stats.bytes_retransmitted / 1e3,
+            "queue_drops": link_up.dropped.get("queue_full", 0),
+            "rate_estimate_kBps": ctl.btl_bw / 1e3 if ctl else None, "min_rtt_ms": ctl.min_rtt * 1e3 if ctl else None,
+            "wall_s": time.perf_counter() - t0}
+
+
+def cc_benchmarks(size, seeds, bandwidth_Bps=50e3, queue_bytes=128_000):
+    rows = []
+    for name, kw in CC_LINKS.items():
+        link = LinkConfig(latency_s=0.02, jitter_s=0.005, bandwidth_bps=8 * bandwidth_Bps, queue_bytes=queue_bytes,
+                          **kw)
+        for cc in ("bbr", "off"):
+            runs = [cc_once(size, link, s, cc) for s in range(seeds)]
+            row = {"link": name, "loss": kw["loss"], "cc": cc, "size_bytes": size, "all_ok": all(r["ok"] for r in runs),
+                   "runs": runs}
+            for key in ("upload_s", "goodput_kBps", "enc_p50_ms", "enc_p95_ms", "retransmitted_kB", "queue_drops",
+                        "rate_estimate_kBps", "wall_s"):
+                vals = [r[key] for r in runs if r[key] is not None]
+                row[key] = statistics.median(vals) if vals else None
+            rows.append(row)
+    return rows
+
+
+def print_cc(rows, size, seeds):
+    print(f"submap upload of {size / 1e6:g} MB over 50 KB/s, 128 kB drop-tail queue, 20 ms one way + 5 ms jitter, "
+          f"loss both ways; one-datagram encoding every 0.25 s; median of {seeds} seeds (simulated time)")
+    print(f"{'link':17s} {'cc':>4s} {'ok':>3s} {'upload s':>9s} {'goodput kB/s':>13s} {'enc p50 ms':>11s} "
+          f"{'enc p95 ms':>11s} {'retx kB':>8s} {'q drops':>8s} {'est kB/s':>9s}")
+    for r in rows:
+        est = f"{r['rate_estimate_kBps']:9.1f}" if r["rate_estimate_kBps"] is not None else f"{'-':>9s}"
+        print(f"{r['link']:17s} {r['cc']:>4s} {'y' if r['all_ok'] else 'N':>3s} {r['upload_s']:9.1f} "
+              f"{r['goodput_kBps']:13.1f} {r['enc_p50_ms']:11.0f} {r['enc_p95_ms']:11.0f} "
+              f"{r['retransmitted_kB']:8.0f} {r['queue_drops']:8.0f} {est}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size-mb", type=float, default=5.0, help="blob size of the transfer benchmark")
@@ -154,12 +240,31 @@ def main(argv=None):
     ap.add_argument("--latency-ms", type=float, default=20.0)
     ap.add_argument("--window", type=int, default=ReliableConfig().window)
     ap.add_argument("--skip-codec", action="store_true")
+    ap.add_argument("--congestion-control", choices=("bbr", "off"), default=ReliableConfig().congestion_control,
+                    help="ReliableConfig.congestion_control of the transfer benchmark (part 2)")
+    ap.add_argument("--cc", action="store_true", help="only the congestion-control comparison (part 3)")
+    ap.add_argument("--cc-size-mb", type=float, default=1.0, help="upload size of the --cc comparison")
     ap.add_argument("--json", type=Path, help="write results here")
     args = ap.parse_args(argv)
 
     link_kw = dict(bandwidth_bps=args.bandwidth_mbps * 1e6, latency_s=args.latency_ms / 1e3, jitter_s=0.005,
                    queue_packets=1000)
-    rcfg = ReliableConfig(window=args.window)
+    rcfg = ReliableConfig(window=args.window, congestion_control=args.congestion_control)
+    meta = {"versions": {"cgsim": cgsim.__version__, "numpy": np.__version__, "python": platform.python_version()},
+            "machine": {"platform": platform.platform(), "processor": platform.processor(),
+                        "cpus": __import__("os").cpu_count()}}
+    if args.cc:
+        size = int(args.cc_size_mb * 1e6)
+        rows = cc_benchmarks(size, args.seeds)
+        print_cc(rows, size, args.seeds)
+        if args.json:
+            out = {"benchmark": "comms-congestion",
+                   "args": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                   "seeds": list(range(args.seeds)), **meta, "cc": rows}
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(out, indent=2))
+            print(f"wrote {args.json}")
+        return
     codec_rows = [] if args.skip_codec else codec_benchmarks(np.random.default_rng(0))
     if codec_rows:
         print(f"{'message':30s} {'bytes':>9s} {'dgrams':>6s} {'enc us':>9s} {'dec us':>9s} {'rx us':>9s} "
@@ -172,7 +277,8 @@ def main(argv=None):
     size = int(args.size_mb * 1e6)
     rows = transfer_benchmarks(size, args.loss, args.seeds, link_kw, rcfg)
     print(f"reliable transfer of {args.size_mb} MB, link {args.bandwidth_mbps} Mbit/s, {args.latency_ms} ms one way, "
-          f"i.i.d. loss both directions, window {args.window}, {args.seeds} seeds (median [min, max])")
+          f"i.i.d. loss both directions, window {args.window}, congestion control {args.congestion_control}, "
+          f"{args.seeds} seeds (median [min, max])")
     print(f"{'loss':>5s} {'ok':>3s} {'sim s':>18s} {'goodput Mbit/s':>22s} {'dgrams/frag':>12s} {'wall s':>7s}")
     for r in rows:
         lo, hi = r["goodput_mbps_spread"]

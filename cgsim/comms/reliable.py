@@ -5,7 +5,10 @@ back. Messages whose class says ``RELIABLE`` (or ``send(..., reliable=True)``) b
 *transfers*: the receiver acks them with fragment bitmaps, the sender retransmits what is
 missing (RACK, and a retransmission timeout per peer: RFC 6298 estimator, Karn's rule, backoff
 kept until a valid sample), and keeps at most ``window`` fragments in flight per transfer and
-``max_multifragment_per_peer`` multi-fragment transfers per peer. Lost acks cost nothing extra
+``max_multifragment_per_peer`` multi-fragment transfers per peer; per-peer congestion control
+(``congestion_control``, cgsim.comms.congestion) paces bulk transfers at the estimated bottleneck
+rate with about 2 x BDP in flight, while small messages take a priority lane that is never held
+(docs/protocol.md, "Congestion control"). Lost acks cost nothing extra
 because every ack carries the whole picture (cumulative index + bitmap). A transfer is done
 only when the receiver reports the message *complete*; fragments a newer ack no longer shows
 (the receiver dropped them) are sent again (docs/protocol.md, "When a transfer is done").
@@ -34,12 +37,14 @@ from cgsim.comms.codec import (
     FLAG_RELIABLE,
     MAX_AGENT_ID,
     MAX_PAYLOAD,
+    OVERHEAD,
     SERVER_ID,
     Packet,
     PacketCodec,
     PacketHeader,
     ReplayWindow,
 )
+from cgsim.comms.congestion import BbrLite
 from cgsim.comms.errors import (
     AuthenticationError,
     ConfigError,
@@ -107,6 +112,39 @@ class ReliableConfig:
     nothing on the wire). Each costs the receiver a partial-message slot, and a Reassembler
     keeps 16 per sender (more evict the least recently updated): staying below that means an
     honest sender never makes the receiver drop fragments it has already acked."""
+    congestion_control: str = "bbr"
+    """Per-peer congestion control of bulk transfers: "bbr" (cgsim.comms.congestion.BbrLite: the
+    bulk lane is paced at the estimated bottleneck rate with about 2 x BDP in flight; random
+    loss is not read as congestion) or "off" (the window alone: the behaviour before congestion
+    control, for ablation)."""
+    cc_priority_max_fragments: int = 2
+    """Reliable transfers of at most this many fragments (keyframe encodings, Init, triggers)
+    take the priority lane: never paced, never held by the congestion window (but counted in
+    it, so bulk yields). Unreliable messages, acks and queries always do."""
+    cc_initial_cwnd_fragments: int = 10
+    """Bulk fragments in flight before the first rate sample (RFC 6928's IW10)."""
+    cc_min_cwnd_fragments: int = 4
+    """Floor of the congestion window, fragments (so loss recovery has acks to work with)."""
+    cc_cwnd_gain: float = 2.0
+    """Congestion window in PROBE_BW, multiple of the estimated BDP."""
+    cc_probe_gain: float = 1.25
+    """Pacing gain of the probe-up phase (the drain phase uses 2 - this)."""
+    cc_bw_window_rounds: int = 10
+    """Round trips the bottleneck-rate max filter remembers."""
+    cc_min_rtt_window_s: float = 10.0
+    """Seconds the min-RTT filter keeps a minimum before accepting a larger sample."""
+    cc_max_probes: int = 3
+    """A bulk transfer whose window is full and that heard no new ack for max(2 x SRTT, min_rto_s)
+    sends its next fragment anyway (a tail-loss probe, RFC 8985 section 7 / RFC 9002's PTO), at
+    most this many times in a row. On a lossy link the acks of a whole small window are lost
+    now and then (at 30 % loss each way, 5 fragments all unacked: 3 %); without a probe the
+    sender would wait for the RTO, and the inflated RTT sample would slow the next wait."""
+    cc_queue_target_s: float = 0.01
+    """Delay guard: a standing queue above max(this, min RTT / 2) is drained (pacing at the
+    drain gain) before the bulk lane probes for more, seconds."""
+    cc_pacing_slack_s: float = 0.02
+    """Pacing credit kept across a coarse poll step or idle time, seconds (at least two full
+    datagrams' worth). An endpoint polled less often than this will not reach the rate."""
 
     def __post_init__(self) -> None:
         positive = {"window": self.window, "initial_rto_s": self.initial_rto_s, "min_rto_s": self.min_rto_s,
@@ -127,6 +165,23 @@ class ReliableConfig:
             raise ConfigError("expected >= 0", field="max_backoff_steps/query_retries")
         if not 1 <= self.max_fragment_payload <= MAX_PAYLOAD:
             raise ConfigError(f"expected 1..{MAX_PAYLOAD}", field="max_fragment_payload")
+        if self.congestion_control not in ("bbr", "off"):
+            raise ConfigError(f"expected 'bbr' or 'off', got {self.congestion_control!r}", field="congestion_control")
+        if not (isinstance(self.cc_max_probes, int) and self.cc_max_probes >= 0):
+            raise ConfigError("expected an integer >= 0", field="cc_max_probes")
+        for name in ("cc_priority_max_fragments", "cc_bw_window_rounds"):
+            if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
+                raise ConfigError("expected an integer >= 1", field=name)
+        if not (isinstance(self.cc_min_cwnd_fragments, int)
+                and 1 <= self.cc_min_cwnd_fragments <= self.cc_initial_cwnd_fragments):
+            raise ConfigError("expected an integer in 1..cc_initial_cwnd_fragments", field="cc_min_cwnd_fragments")
+        if not self.cc_cwnd_gain >= 1.0:
+            raise ConfigError(f"expected >= 1, got {self.cc_cwnd_gain!r}", field="cc_cwnd_gain")
+        if not 1.0 <= self.cc_probe_gain < 2.0:
+            raise ConfigError(f"expected [1, 2), got {self.cc_probe_gain!r}", field="cc_probe_gain")
+        for name in ("cc_min_rtt_window_s", "cc_pacing_slack_s", "cc_queue_target_s"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ConfigError("expected a finite duration > 0 s", field=name)
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,6 +226,8 @@ class EndpointStats:
     messages_delivered: int = 0
     fragments_sent: int = 0
     retransmissions: int = 0
+    bytes_retransmitted: int = 0
+    """Datagram bytes of retransmitted fragments (headers included)."""
     acks_sent: int = 0
     acks_received: int = 0
     queries_sent: int = 0
@@ -245,7 +302,7 @@ class _Transfer:
     __slots__ = ("message_id", "dst", "msg_type", "frags", "count", "acked", "n_acked", "cum_acked",
                  "next_new", "inflight", "state", "started", "finished", "sent", "query_tries",
                  "query_due", "reason", "rack_time", "backoff_level", "probe_after", "last_progress", "last_ack_seq",
-                 "reneged")
+                 "reneged", "probes", "last_probe")
 
     def __init__(self, message_id: int, dst: int, msg_type: int, frags: list[bytes], now: float, resume: bool):
         self.message_id, self.dst, self.msg_type = message_id, dst, msg_type
@@ -255,7 +312,9 @@ class _Transfer:
         self.n_acked = 0
         self.cum_acked = 0
         self.next_new = 0
-        self.inflight: dict[int, list] = {}  # index -> [last_sent_time, transmissions, first_sent_time]
+        # index -> [last_sent_time, transmissions, first_sent_time, datagram bytes, congestion snapshot
+        #           (None without congestion control), lost kind (0 in flight, 1 RACK loss, 2 timed out)]
+        self.inflight: dict[int, list] = {}
         self.state = "querying" if resume else "sending"
         self.started = now
         self.finished: float | None = None
@@ -269,6 +328,8 @@ class _Transfer:
         self.last_progress = now
         self.last_ack_seq = -1  # header sequence of the newest Ack applied (the receiver's latest state)
         self.reneged = 0  # fragments the receiver acked and later dropped (evicted, expired, restarted)
+        self.probes = 0  # congestion-window probes sent since the last newly acked fragment
+        self.last_probe = -math.inf
 
     def status(self) -> TransferStatus:
         return TransferStatus(self.message_id, self.dst, self.msg_type, self.count, self.n_acked, self.sent,
@@ -305,6 +366,10 @@ class ReliableEndpoint:
         self._transfers: OrderedDict[tuple[int, int], _Transfer] = OrderedDict()
         self._finished: OrderedDict[tuple[int, int], TransferStatus] = OrderedDict()
         self._rtt: dict[int, RttEstimator] = {}  # per peer: paths to different agents differ
+        self._cc: dict[int, BbrLite] = {}  # per peer congestion state (ReliableConfig.congestion_control)
+        self._cc_on = self.config.congestion_control != "off"
+        self._last_poll: float | None = None
+        self._poll_gap = 0.0  # seconds between polls: jumps up at once, decays slowly (pacing credit)
         self._tokens = 0.0
         self._tokens_at: float | None = None
         self._next_expire = -math.inf
@@ -323,6 +388,23 @@ class ReliableEndpoint:
     def rtt_estimate(self, peer: int) -> RttEstimator:
         """The RFC 6298 estimator of the path to ``peer`` (created with initial_rto_s if new)."""
         return self._peer(peer)
+
+    def congestion(self, peer: int) -> BbrLite | None:
+        """The congestion controller of the path to ``peer`` (None with congestion_control="off")."""
+        return self._cc_for(peer) if self._cc_on else None
+
+    def _cc_for(self, peer: int) -> BbrLite:
+        c = self._cc.get(peer)
+        if c is None:
+            cfg = self.config
+            c = self._cc[peer] = BbrLite(cfg.max_fragment_payload + OVERHEAD,
+                                         initial_cwnd_fragments=cfg.cc_initial_cwnd_fragments,
+                                         min_cwnd_fragments=cfg.cc_min_cwnd_fragments, cwnd_gain=cfg.cc_cwnd_gain,
+                                         probe_gain=cfg.cc_probe_gain, bw_window_rounds=cfg.cc_bw_window_rounds,
+                                         min_rtt_window_s=cfg.cc_min_rtt_window_s,
+                                         pacing_slack_s=cfg.cc_pacing_slack_s,
+                                         queue_target_s=cfg.cc_queue_target_s)
+        return c
 
     def _peer(self, peer: int) -> RttEstimator:
         e = self._rtt.get(peer)
@@ -408,6 +490,9 @@ class ReliableEndpoint:
         datagram = self.codec.seal(header, payload)
         self.channel.send(datagram, dst)
         self.stats.datagrams_sent += 1
+        if self._cc_on and dst != BROADCAST_ID:
+            # everything to the peer uses its path
+            self._cc_for(dst).charge(self.clock(), len(datagram), self._poll_gap)
         by_type = self.stats.bytes_sent_by_type
         name = _TYPE_NAMES.get(msg_type, str(msg_type))
         by_type[name] = by_type.get(name, 0) + len(datagram)
@@ -420,6 +505,10 @@ class ReliableEndpoint:
     def poll(self) -> list[Received]:
         """Process arrivals, send acks and (re)transmissions; return delivered messages."""
         now = self.clock()
+        if self._last_poll is not None and now > self._last_poll:
+            gap = now - self._last_poll
+            self._poll_gap = max(gap, 0.875 * self._poll_gap + 0.125 * gap)
+        self._last_poll = now
         out: list[Received] = []
         acks_due: dict[tuple[int, int], None] = {}
         for addr, data in self.channel.poll(now):
@@ -551,14 +640,18 @@ class ReliableEndpoint:
             est = self._peer(sender)
             if new.size:
                 t.backoff_level = 0  # the peer is alive and receiving: no reason to back off
+                t.probes = 0
                 t.last_progress = now
                 t.acked[new] = True
                 t.n_acked += int(new.size)
                 sample = None
+                cc_acked = [] if self._cc_on else None
                 for i in new.tolist():
                     entry = t.inflight.pop(i, None)
                     if entry is None:
                         continue
+                    if cc_acked is not None:
+                        cc_acked.append((entry[3], entry[0], entry[4], entry[1], entry[5]))
                     r = None
                     if entry[1] == 1:  # Karn: only unambiguous samples
                         r = now - entry[0]
@@ -582,6 +675,8 @@ class ReliableEndpoint:
                         t.rack_time = max(t.rack_time, entry[0])
                 if sample is not None:
                     est.sample(sample[1])
+                if cc_acked:
+                    self._cc_for(sender).on_ack(now, cc_acked)
         if fresh and not complete:
             self._take_back(t, ack, held)
         while t.cum_acked < t.count and t.acked[t.cum_acked]:
@@ -622,6 +717,12 @@ class ReliableEndpoint:
     # -- the sender pump ----------------------------------------------------------------------
     def _finish(self, t: _Transfer, state: str, now: float, reason: str = "") -> None:
         t.state, t.finished, t.reason = state, now, reason
+        if self._cc_on and t.inflight:
+            cc = self._cc_for(t.dst)
+            for entry in t.inflight.values():
+                if entry[5] == 0:
+                    cc.on_give_up(entry[3])  # no longer in flight as far as the window goes
+            t.inflight.clear()
         key = (t.dst, t.message_id)
         self._transfers.pop(key, None)
         self._finished[key] = t.status()
@@ -647,14 +748,23 @@ class ReliableEndpoint:
         return True
 
     def _send_fragment(self, t: _Transfer, idx: int, now: float) -> None:
+        nbytes = len(t.frags[idx]) + OVERHEAD
+        kind, snap = 0, None
+        if self._cc_on:
+            in_window = t.count > self.config.cc_priority_max_fragments
+            kind = 0 if in_window else 3
+            snap = self._cc_for(t.dst).on_send(now, nbytes, in_window)
         self._emit(t.dst, t.msg_type, FLAG_RELIABLE, t.message_id, idx, t.count, t.frags[idx])
         entry = t.inflight.get(idx)
         if entry is None:
-            t.inflight[idx] = [now, 1, now]
+            t.inflight[idx] = [now, 1, now, nbytes, snap, kind]
         else:
             entry[0] = now
             entry[1] += 1
+            entry[4] = snap
+            entry[5] = kind
             self.stats.retransmissions += 1
+            self.stats.bytes_retransmitted += nbytes
         t.sent += 1
         self.stats.fragments_sent += 1
 
@@ -664,6 +774,7 @@ class ReliableEndpoint:
         for t in self._transfers.values():
             if t.count > 1 and (t.sent > 0 or t.state == "querying"):
                 active[t.dst] = active.get(t.dst, 0) + 1
+        blocked: set[int] = set()  # peers whose bulk lane ran into the congestion window or pacing
         # Smallest transfers first: a pose or encoding must not queue behind a 30 MB submap.
         for t in sorted(self._transfers.values(), key=lambda t: t.count - t.n_acked):
             if now - t.started > cfg.transfer_timeout_s:
@@ -686,33 +797,66 @@ class ReliableEndpoint:
                                                 self._peer(t.dst).effective_rto * cfg.backoff ** (t.query_tries - 1))
                 if t.state == "querying":
                     continue
-            if not self._pump_transfer(t, now):
+            r = self._pump_transfer(t, now)
+            if r is False:
                 return  # out of pacing tokens: nothing else may send either
+            if r is _BLOCKED:
+                blocked.add(t.dst)
+        if self._cc_on:
+            # A peer whose bulk lane was not held back had nothing more to send: its rate samples
+            # until that data is acked say how fast the sender was, not the path (BBR's app-limited).
+            for peer, cc in self._cc.items():
+                if peer not in blocked and cc.inflight < cc.cwnd:
+                    cc.mark_app_limited()
 
-    def _pump_transfer(self, t: _Transfer, now: float) -> bool:
+    def _pump_transfer(self, t: _Transfer, now: float):
+        """Send what ``t`` may send now. Returns True, False (out of the endpoint's rate-limit
+        tokens: stop everything) or _BLOCKED (the peer's congestion window or pacing holds its
+        bulk lane; other peers and the priority lane go on)."""
         cfg = self.config
         if now - t.last_progress > cfg.stall_timeout_s:
             self._finish(t, "failed", now, f"no fragment acknowledged for {cfg.stall_timeout_s} s")
             return True
         # Retransmissions first: the oldest holes are what hold the window back.
         # RACK (RFC 8985): a fragment is lost once one sent more than a reordering window after
-        # it has been acked. That needs acks, i.e. a live path, so it is never throttled: on a
-        # lossy but live link every loss is repaired about one round trip later.
+        # it has been acked. That needs acks, i.e. a live path, so it is never throttled by the
+        # timeout logic: on a lossy but live link every loss is repaired about one round trip later.
         # Timeouts catch the rest (an outage, the tail of a transfer): each resends the oldest
         # timed-out fragments (32, then 2) and doubles the path's RTO (RttEstimator.timed_out, kept
         # until a valid sample), so a dead path costs two datagrams per backoff period. After
         # two timeouts in a row without progress no new data goes out until a probe is
         # answered. Any newly acked fragment resets the transfer's level (in _apply_ack).
+        # With congestion control, fragments found lost are marked (and leave the window) at
+        # once; retransmissions and new data of a bulk transfer then wait for the window and
+        # the pacer, those of a small transfer (the priority lane) do not.
         est = self._peer(t.dst)
         rto = est.effective_rto
         reo_wnd = est.min_rtt / 4.0 if math.isfinite(est.min_rtt) else 0.0
         lost_before = t.rack_time - reo_wnd
+        cc = self._cc_for(t.dst) if self._cc_on else None
+        priority = cc is None or t.count <= cfg.cc_priority_max_fragments
         resend, timed = [], []
-        for idx, (sent_at, _, _) in t.inflight.items():
-            if sent_at < lost_before:
-                resend.append((sent_at, idx))
-            elif now - sent_at >= rto:
-                timed.append((sent_at, idx))
+        on_wire = 0  # fragments of t in flight and not found lost
+        if priority:  # no congestion control, or the priority lane (not in the window): as before
+            for idx, entry in t.inflight.items():
+                sent_at = entry[0]
+                if sent_at < lost_before:
+                    resend.append((sent_at, idx))
+                elif now - sent_at >= rto:
+                    timed.append((sent_at, idx))
+        else:
+            for idx, entry in t.inflight.items():
+                sent_at = entry[0]
+                if entry[5]:
+                    resend.append((sent_at, idx))
+                elif sent_at < lost_before:
+                    entry[5] = 1
+                    cc.on_lost(entry[3])
+                    resend.append((sent_at, idx))
+                else:
+                    on_wire += 1
+                    if now - sent_at >= rto:
+                        timed.append((sent_at, idx))
         if timed and now >= t.probe_after:
             timed.sort()
             # At most 32 of the oldest (2 once the path looks dead): a timeout is as often a
@@ -720,15 +864,33 @@ class ReliableEndpoint:
             # (256) into a bandwidth-capped queue doubled the queue and the upload's bytes.
             # The tail of a transfer (few in flight) is still resent at once; once acks of
             # the resent ones come back, RACK finds the rest.
-            resend += timed[:32] if t.backoff_level == 0 else timed[:2]
+            chosen = timed[:32] if t.backoff_level == 0 else timed[:2]
+            if not priority:
+                for _, idx in chosen:
+                    entry = t.inflight[idx]
+                    entry[5] = 2
+                    cc.on_give_up(entry[3])
+                    on_wire -= 1
+            resend += chosen
             t.backoff_level = min(t.backoff_level + 1, cfg.max_backoff_steps)
             est.timed_out(now)
             t.probe_after = now + est.effective_rto
         resend.sort()
         for _, idx in resend:
+            if not priority and not cc.can_send(now, len(t.frags[idx]) + OVERHEAD):
+                if self._may_probe(t, now, on_wire, est):
+                    # A probe: new data if there is any (its ack gives an RTT sample), else this.
+                    new = self._next_new_index(t)
+                    if not self._take_tokens(now, len(t.frags[idx if new is None else new])):
+                        return False
+                    self._send_fragment(t, idx if new is None else new, now)
+                    if new is not None:
+                        t.next_new = new + 1
+                return self._held_back(t, now, on_wire)
             if not self._take_tokens(now, len(t.frags[idx])):
                 return False
             self._send_fragment(t, idx, now)
+            on_wire += 1
         if t.n_acked == t.count and not t.inflight:
             # Every fragment was reported held, but no Ack said "complete" (lost, or the
             # receiver dropped fragments since): ask for its current state, with backoff.
@@ -746,8 +908,45 @@ class ReliableEndpoint:
             if t.acked[idx]:
                 t.next_new += 1
                 continue
+            if not priority and not cc.can_send(now, len(t.frags[idx]) + OVERHEAD):
+                if self._may_probe(t, now, on_wire, est):
+                    if not self._take_tokens(now, len(t.frags[idx])):
+                        return False
+                    self._send_fragment(t, idx, now)
+                    t.next_new += 1
+                return self._held_back(t, now, on_wire)
             if not self._take_tokens(now, len(t.frags[idx])):
                 return False
             self._send_fragment(t, idx, now)
+            on_wire += 1
             t.next_new += 1
         return True
+
+    def _next_new_index(self, t: _Transfer) -> int | None:
+        """The next never-acked fragment new data would send, if the window allows one."""
+        if t.backoff_level > 1 or len(t.inflight) >= self.config.window:
+            return None
+        limit = min(t.count, t.cum_acked + ACK_SPAN)
+        while t.next_new < limit and t.acked[t.next_new]:
+            t.next_new += 1
+        return t.next_new if t.next_new < limit else None
+
+    def _may_probe(self, t: _Transfer, now: float, on_wire: int, est: RttEstimator) -> bool:
+        """The window is full: may ``t`` send one fragment anyway, as a probe (cc_max_probes)?"""
+        if on_wire <= 0 or t.probes >= self.config.cc_max_probes or est.srtt is None:
+            return False
+        if now - max(t.last_progress, t.last_probe) < max(2.0 * est.srtt, self.config.min_rto_s):
+            return False
+        t.probes += 1
+        t.last_probe = now
+        return True
+
+    @staticmethod
+    def _held_back(t: _Transfer, now: float, on_wire: int):
+        if on_wire <= 0:
+            t.last_progress = now  # waiting for the window (another transfer has it) is not stalling
+        return _BLOCKED
+
+
+_BLOCKED = object()
+"""_pump_transfer's answer when congestion control holds a bulk transfer back."""

@@ -1,7 +1,8 @@
 """A simulated lossy, bandwidth-limited network driven by simulation time and a seeded Generator.
 
 Each directed link (src -> dst) applies, in the order a real path would:
-  1. admission to the sender's transmit queue (tail drop when ``queue_packets`` are waiting),
+  1. admission to the sender's transmit queue (tail drop when ``queue_packets`` are waiting,
+     or, optionally, when the packet would make the waiting bytes exceed ``queue_bytes``),
   2. serialisation at ``bandwidth_bps`` (the packet leaves when the previous one has),
   3. loss on the wire: i.i.d. ``loss`` and a Gilbert-Elliott two-state burst channel,
   4. propagation ``latency_s`` + uniform jitter, plus occasional extra ``reorder_delay_s``,
@@ -48,6 +49,10 @@ class LinkConfig:
     """Serialisation rate, bits per second (inf: no cap, no queue)."""
     queue_packets: int = 1000
     """Packets that may wait for the transmitter; more are tail-dropped."""
+    queue_bytes: int | None = None
+    """Bytes that may wait for the transmitter (the packet being serialised included), as a real
+    router's or radio's buffer; a packet that would exceed it is tail-dropped. None: only
+    ``queue_packets`` limits the queue. Only meaningful with a finite ``bandwidth_bps``."""
     reorder: float = 0.0
     """Probability that a packet is held back an extra ``reorder_delay_s``."""
     reorder_delay_s: float = 0.02
@@ -77,6 +82,8 @@ class LinkConfig:
                               field="bandwidth_bps")
         if not (isinstance(self.queue_packets, int) and self.queue_packets >= 1):
             raise ConfigError(f"expected an integer >= 1, got {self.queue_packets!r}", field="queue_packets")
+        if self.queue_bytes is not None and not (isinstance(self.queue_bytes, int) and self.queue_bytes >= 1):
+            raise ConfigError(f"expected an integer >= 1 (or None), got {self.queue_bytes!r}", field="queue_bytes")
         if not (isinstance(self.corrupt_bits, int) and self.corrupt_bits >= 1):
             raise ConfigError(f"expected an integer >= 1, got {self.corrupt_bits!r}", field="corrupt_bits")
 
@@ -116,7 +123,17 @@ class SimulatedLink:
         self._deliver = deliver  # callable(arrival_time, link, data)
         self._bad = False
         self._busy_until = -math.inf
-        self._queue: deque[float] = deque()  # transmit-end times of packets not yet on the wire
+        self._queue: deque[tuple[float, int]] = deque()  # (transmit-end time, bytes) of packets not yet sent
+        self._queued_bytes = 0
+
+    def queued(self, now: float) -> tuple[int, int]:
+        """(packets, bytes) waiting for or in the transmitter at ``now``."""
+        n = b = 0
+        for end, size in self._queue:
+            if end > now:
+                n += 1
+                b += size
+        return n, b
 
     def transmit(self, data: bytes, now: float) -> None:
         c = self.config
@@ -129,14 +146,16 @@ class SimulatedLink:
         t = now
         if math.isfinite(c.bandwidth_bps):
             q = self._queue
-            while q and q[0] <= now:
-                q.popleft()
-            if len(q) >= c.queue_packets:
+            while q and q[0][0] <= now:
+                self._queued_bytes -= q.popleft()[1]
+            if len(q) >= c.queue_packets or (c.queue_bytes is not None
+                                             and self._queued_bytes + len(data) > c.queue_bytes):
                 self.stats.dropped["queue_full"] += 1
                 return
             start = max(now, self._busy_until)
             self._busy_until = t = start + len(data) * 8.0 / c.bandwidth_bps
-            q.append(t)
+            q.append((t, len(data)))
+            self._queued_bytes += len(data)
         # Gilbert-Elliott state moves once per packet, before this packet's fate is drawn.
         if c.burst_p > 0 or self._bad:
             self._bad = (u[0] >= c.burst_r) if self._bad else (u[0] < c.burst_p)
