@@ -18,6 +18,14 @@ threshold by covisibility band, and precision at recall 0.6 under other definiti
 
 The tuning scenes apartment-4 ... -7 use ``--scene apartment-4`` etc.; the learned
 whitening is trained on other scenes (cgsim.models.train_codebook.LW_SCENES).
+
+Scorings (``results["160x120"]["scoring"]``, cgsim.models.sequence_match), each with the
+same metrics: ``single`` (the cosine of the pair, what the rest of this file reports),
+``seqslam`` (equal-weight window, radius 2, slack 1), ``sequence`` (neighbour support with
+weight 0.25, radius 1), ``contextual`` (cosine blended with the correlation of the two
+similarity profiles against all keyframes, weight 0.5), ``contextual+sequence``; each also
+``_causal`` (only what an agent has received when the later keyframe of the pair arrives).
+Keyframe timestamps are the keyframe index times ``--kf-dt`` within each agent.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ from cgsim.models.place_recognition import (  # noqa: E402
     precision_recall,
     similarity_matrix,
 )
+from cgsim.models.sequence_match import contextual_similarity_matrix, sequence_scores_by_agent  # noqa: E402
 
 COVISIBLE = 0.3
 AMBIGUOUS = (0.05, 0.3)
@@ -63,6 +72,61 @@ def _precision_at(s, pos, keep=None, recall=0.6):
     return precision_at_recall(s, pos, recall)
 
 
+SEQSLAM = dict(radius=2, slack=1, weight=4.0)      # equal-weight SeqSLAM window (weight = 2 * radius)
+SEQUENCE = dict(radius=1, slack=0, weight=0.25)    # neighbour support, chosen on the design scenes
+CONTEXT_WEIGHT = 0.5                               # contextual_similarity weight, chosen on the design scenes
+OPERATING = (0.15, 0.2, 0.25, 0.3, 0.35, 0.4)
+
+
+def scorings(Zw, agent, t, sequence=None, context_weight=CONTEXT_WEIGHT):
+    """name -> [N, N] pair scores: the single-pair cosine and the sequence / contextual variants."""
+    sequence = SEQUENCE if sequence is None else sequence
+    S = similarity_matrix(Zw, Zw).astype(np.float64)
+    out = {"single": S}
+    for causal in (False, True):
+        sfx = "_causal" if causal else ""
+        out["seqslam" + sfx] = sequence_scores_by_agent(S, agent, t, causal=causal, **SEQSLAM)
+        out["sequence" + sfx] = sequence_scores_by_agent(S, agent, t, causal=causal, **sequence)
+        ctx = contextual_similarity_matrix(Zw, context_weight, t, causal=causal)
+        out["contextual" + sfx] = ctx
+        out["contextual+sequence" + sfx] = sequence_scores_by_agent(ctx, agent, t, causal=causal, **sequence)
+    return out
+
+
+def pair_metrics(M, pairs, cov, agent, C):
+    """Strict P, P*, AP, top-1, recall at P* 0.95, FPs at recall 0.6 by band, fixed-threshold points."""
+    pos = cov >= COVISIBLE
+    amb = (cov > AMBIGUOUS[0]) & (cov < AMBIGUOUS[1])
+    s = M[pairs[:, 0], pairs[:, 1]]
+    p06, th06 = precision_at_recall(s, pos, 0.6)
+    p06c, th06c = precision_at_recall(s[~amb], pos[~amb], 0.6)
+    fp = (s >= th06) & ~pos
+    bands = [0.0, 0.05, 0.1, 0.2, COVISIBLE]
+    fp_bands = {f"{lo:g}-{hi:g}": int(np.sum(fp & (cov >= lo) & (cov < hi))) for lo, hi in zip(bands[:-1], bands[1:])}
+    pk, rk, _ = precision_recall(s[~amb], pos[~amb])
+    ok95 = pk >= 0.95
+    p, r, _ = precision_recall(s, pos)
+    n = len(M)
+    S_other = np.where(agent[:, None] != agent[None, :], M, -np.inf)
+    best = np.argmax(S_other, axis=1)
+    has_pos = (C >= COVISIBLE).any(axis=1)
+    ops = {}
+    for th in OPERATING:
+        sel = s >= th
+        tp = int(np.sum(sel & pos))
+        ops[f"{th:g}"] = {"precision": tp / max(int(sel.sum()), 1), "recall": tp / int(pos.sum()),
+                          "precision_without_ambiguous": tp / max(int(np.sum(sel & ~amb)), 1)}
+    return {
+        "precision_at_recall_0.6": p06, "threshold_at_recall_0.6": th06,
+        "precision_at_recall_0.6_without_ambiguous": p06c, "threshold_at_recall_0.6_without_ambiguous": th06c,
+        "recall_at_precision_0.95_without_ambiguous": float(rk[ok95].max()) if ok95.any() else 0.0,
+        "average_precision": float(np.sum(np.diff(np.r_[0.0, r]) * p)),
+        "top1_precision": float(np.mean(C[np.arange(n), best][has_pos] >= COVISIBLE)),
+        "false_positives_at_recall_0.6_by_covisibility": fp_bands,
+        "at_threshold": ops,
+    }
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--encoder", default="vlad")
@@ -73,10 +137,15 @@ def main(argv=None) -> int:
     ap.add_argument("--kf-dt", type=float, default=1.0, help="seconds between keyframes")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="write the results here")
+    ap.add_argument("--seq-radius", type=int, default=SEQUENCE["radius"], help="'sequence' scoring: neighbours each side")
+    ap.add_argument("--seq-slack", type=int, default=SEQUENCE["slack"], help="'sequence' scoring: speed slack (keyframes)")
+    ap.add_argument("--seq-weight", type=float, default=SEQUENCE["weight"], help="'sequence' scoring: neighbour weight")
+    ap.add_argument("--context-weight", type=float, default=CONTEXT_WEIGHT, help="'contextual' scoring weight")
     a = ap.parse_args(argv)
 
     import cv2
 
+    seq = dict(radius=a.seq_radius, slack=a.seq_slack, weight=a.seq_weight)
     kw = {"path": a.encoder_path} if a.encoder_path else {}
     enc = get_encoder(a.encoder, **kw)
     t0 = time.perf_counter()
@@ -141,6 +210,12 @@ def main(argv=None) -> int:
             "average_precision": ap_,
             "top1_precision": top1, "encode_ms_median": float(q[1]), "encode_ms_iqr": [float(q[0]), float(q[2])],
         }
+        if res_name == "160x120":      # the encoder area-resizes: 320x240 gives the same encodings
+            kf_t = np.zeros(n)
+            for g in np.unique(agent):
+                kf_t[agent == g] = np.arange(int(np.sum(agent == g))) * a.kf_dt
+            results[res_name]["scoring"] = {k: pair_metrics(M, pairs, cov, agent, C)
+                                            for k, M in scorings(Zw, agent, kf_t, seq, a.context_weight).items()}
     from cgsim.comms.messages import KeyframeEncoding
 
     wire = {q: len(KeyframeEncoding(0, 0, 0.0, Z[0], q).encode()) for q in ("float16", "int8")}
@@ -151,6 +226,7 @@ def main(argv=None) -> int:
         "keyframes": int(n), "pairs": len(pairs), "covisible_pairs": int(pos.sum()), "ambiguous_pairs": int(amb.sum()),
         "covisible_threshold": COVISIBLE, "covisibility": "mean of both directions, 5 %/10 cm depth agreement",
         "covisible_pairs_min_both_directions": int((cov_min >= COVISIBLE).sum()),
+        "scoring_parameters": {"seqslam": SEQSLAM, "sequence": seq, "context_weight": a.context_weight},
         "results": results, "render_s": t_render, "covisibility_s": t_cov,
         "versions": {"python": platform.python_version(), "numpy": np.__version__, "opencv": cv2.__version__},
         "machine": {"platform": platform.platform(), "processor": platform.processor(), "cpus": __import__("os").cpu_count()},
@@ -174,6 +250,10 @@ def main(argv=None) -> int:
     print(f"P@R0.6 with GT min(both directions) >= 0.3: {v['precision_at_recall_0.6_gt_min_both_directions']:.3f} "
           f"(band 0.05-0.3 left out: {v['precision_at_recall_0.6_gt_min_both_directions_without_ambiguous']:.3f}); "
           f"mean-GT with only 0.1-0.3 left out: {v['precision_at_recall_0.6_ambiguous_0.1_0.3_left_out']:.3f}")
+    print(f"scoring (160x120) {'':14} | {'P@R0.6':>6} | {'P*':>5} | {'AP':>5} | {'top-1':>5} | FPs @ R0.6 by covisibility")
+    for k, m in v["scoring"].items():
+        print(f"  {k:28} | {m['precision_at_recall_0.6']:6.3f} | {m['precision_at_recall_0.6_without_ambiguous']:5.3f} | "
+              f"{m['average_precision']:5.3f} | {m['top1_precision']:5.3f} | {m['false_positives_at_recall_0.6_by_covisibility']}")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(out, indent=2))

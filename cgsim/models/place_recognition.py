@@ -4,6 +4,9 @@ Matching (what an agent or the server runs, no ground truth):
 
 - :func:`similarity_matrix` — cosine similarities of two sets of L2-normalised encodings.
 - :func:`best_matches` — the database entries most similar to one query, above a threshold.
+- Scoring a pair with more than its own cosine (temporal neighbours, SeqSLAM-style; the
+  correlation of similarity profiles): :mod:`cgsim.models.sequence_match`. Measured in
+  docs/place_recognition.md; not used by agents or the server (it did not clearly help).
 
 Ground truth (for tests and benchmarks only; ``cgsim.eval``-side use, never inside an agent):
 
