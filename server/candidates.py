@@ -349,17 +349,52 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
     """
     cfg = config
     cache = {} if cache is None else cache
+    proposals = list(encoding_candidates(sa.encodings, sb.encodings, cfg.top_k, cfg.min_similarity, cfg.mutual,
+                                         cfg.per_keyframe, mask))
+    # Features and keyframe depths of the next ``prefetch`` proposals are prepared in worker
+    # threads while the calling thread verifies (cv2 and the numba rasterizer release the GIL):
+    # on two cores this roughly halves the candidate stage. Every result is what the serial
+    # code computes; futures are only consumed in proposal order.
+    pool = None
+    if cfg.workers > 1 and len(proposals) > 1:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = ThreadPoolExecutor(max_workers=int(cfg.workers), thread_name_prefix="candidates")
+    pending: dict = {}
+
+    def fkey(s, k):
+        return ("f", s.agent, int(k), cfg.feature, cfg.max_features, cfg.min_width)
+
+    def _extract(s, k):
+        return extract_features(s.images[k], cfg.feature, cfg.max_features, cfg.min_width)
+
+    def _depth(s, k):
+        return s.keyframe_depth(k, cfg.min_depth_m, source=cfg.depth_source)
+
+    def prefetch(n):
+        if pool is None or n >= len(proposals):
+            return
+        i, j, _ = proposals[n]
+        for s, k in ((sa, i), (sb, j)):
+            key = fkey(s, k)
+            if key[1:] not in cache and key not in pending:
+                pending[key] = pool.submit(_extract, s, k)
+            dkey = ("d", id(s), int(k))
+            if cfg.depth_check and dkey not in pending:
+                pending[dkey] = pool.submit(_depth, s, k)
 
     def feats(s, k):
-        key = (s.agent, int(k), cfg.feature, cfg.max_features, cfg.min_width)
-        if key not in cache:
-            cache[key] = extract_features(s.images[k], cfg.feature, cfg.max_features, cfg.min_width)
-        return cache[key]
+        key = fkey(s, k)
+        if key[1:] not in cache:
+            f = pending.pop(key, None)
+            cache[key[1:]] = f.result() if f is not None else _extract(s, k)
+        return cache[key[1:]]
 
     def depth(s, k):
         if not cfg.depth_check:
             return None
-        return s.keyframe_depth(k, cfg.min_depth_m, source=cfg.depth_source)
+        f = pending.get(("d", id(s), int(k)))
+        return f.result() if f is not None else _depth(s, k)
 
     def lift(s, k, uv, d):
         T = s.T_submap_cam[k]
@@ -371,31 +406,46 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
         return X
 
     out = []
-    for i, j, sim in encoding_candidates(sa.encodings, sb.encodings, cfg.top_k, cfg.min_similarity, cfg.mutual,
-                                         cfg.per_keyframe, mask):
-        fa, fb = feats(sa, i), feats(sb, j)
-        # Epipolar check first; depth (rendered on demand, cached) only for pairs that pass it.
-        v = verify_pair(sa.images[i], sb.images[j], sa.intrinsics, sb.intrinsics, None, None, cfg, feats=(fa, fb))
-        da = db = None
-        if v.ok and cfg.depth_check:
-            da, db = depth(sa, i), depth(sb, j)
-            if da is not None and db is not None:
-                v = verify_pair(sa.images[i], sb.images[j], sa.intrinsics, sb.intrinsics, da, db, cfg,
-                                feats=(fa, fb), epipolar=v)
-        if v.ok:
-            T_ab = pa = pb = None
-            Ta, Tb = sa.T_submap_cam[i], sb.T_submap_cam[j]
-            if v.T_ca_cb is not None:
-                T_ab = Ta @ v.T_ca_cb @ se3_inverse(Tb)
-                pa = v.points_a @ Ta[:3, :3].T + Ta[:3, 3]
-                pb = v.points_b @ Tb[:3, :3].T + Tb[:3, 3]
-            uva, uvb = fa.keypoints[v.matches[:, 0]], fb.keypoints[v.matches[:, 1]]
-            out.append(CandidatePair(i, j, sim, v.n_matches, v.n_inliers, v.n_depth_inliers, T_ab, pa, pb,
-                                     uva, uvb, lift(sa, i, uva, da), lift(sb, j, uvb, db)))
-            if cfg.max_verified and len(out) >= cfg.max_verified:
+    try:
+        for n in range(min(cfg.prefetch, len(proposals))):
+            prefetch(n)
+        for n, (i, j, sim) in enumerate(proposals):
+            prefetch(n + max(cfg.prefetch, 0))
+            if _verify_proposal(sa, sb, i, j, sim, cfg, feats, depth, lift, out):
                 break
+    finally:
+        if pool is not None:
+            for f in pending.values():
+                f.cancel()
+            pool.shutdown(wait=True)
     out.sort(key=lambda c: -c.score)
     return out
+
+
+def _verify_proposal(sa, sb, i, j, sim, cfg, feats, depth, lift, out) -> bool:
+    """Verify one proposal (i, j) and append it to ``out`` if it passes; True = stop (enough)."""
+    fa, fb = feats(sa, i), feats(sb, j)
+    # Epipolar check first; depth (rendered on demand, cached) only for pairs that pass it.
+    v = verify_pair(sa.images[i], sb.images[j], sa.intrinsics, sb.intrinsics, None, None, cfg, feats=(fa, fb))
+    da = db = None
+    if v.ok and cfg.depth_check:
+        da, db = depth(sa, i), depth(sb, j)
+        if da is not None and db is not None:
+            v = verify_pair(sa.images[i], sb.images[j], sa.intrinsics, sb.intrinsics, da, db, cfg,
+                            feats=(fa, fb), epipolar=v)
+    if v.ok:
+        T_ab = pa = pb = None
+        Ta, Tb = sa.T_submap_cam[i], sb.T_submap_cam[j]
+        if v.T_ca_cb is not None:
+            T_ab = Ta @ v.T_ca_cb @ se3_inverse(Tb)
+            pa = v.points_a @ Ta[:3, :3].T + Ta[:3, 3]
+            pb = v.points_b @ Tb[:3, :3].T + Tb[:3, 3]
+        uva, uvb = fa.keypoints[v.matches[:, 0]], fb.keypoints[v.matches[:, 1]]
+        out.append(CandidatePair(i, j, sim, v.n_matches, v.n_inliers, v.n_depth_inliers, T_ab, pa, pb,
+                                 uva, uvb, lift(sa, i, uva, da), lift(sb, j, uvb, db)))
+        if cfg.max_verified and len(out) >= cfg.max_verified:
+            return True
+    return False
 
 
 def find_loop_candidates(s, config: CandidateConfig = CandidateConfig(), cache: dict | None = None,

@@ -41,3 +41,17 @@ def test_forced_similar_encodings_are_rejected_geometrically():
     b = make_submap("B", 1)
     c = find_candidates(a, b)
     assert c and c[0].score >= 25
+
+
+def test_prefetch_threads_give_the_serial_result():
+    """workers > 1 only prepares features and depths ahead: same pairs, same numbers, same order,
+    including an early stop at max_verified (the prefetched extra work is discarded)."""
+    a, b = make_submap("A", 0), make_submap("B", 1)
+    for mv in (0, 2):
+        serial = find_candidates(a, b, CandidateConfig(workers=1, max_verified=mv))
+        a2, b2 = make_submap("A", 0), make_submap("B", 1)   # fresh depth caches
+        threaded = find_candidates(a2, b2, CandidateConfig(workers=2, prefetch=3, max_verified=mv))
+        assert [c.to_dict() for c in threaded] == [c.to_dict() for c in serial]
+        assert serial and (mv == 0 or len(serial) == mv)
+        for s, t in zip(serial, threaded):
+            np.testing.assert_array_equal(s.T_a_b, t.T_a_b)
