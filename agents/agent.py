@@ -99,6 +99,10 @@ class SlamAgent:
         self._queue: list[Keyframe] = []
         self._stop = False
         self._snapshot = None  # threaded mapping: the map tracking renders (published per step)
+        self.scale_corrections: list[dict] = []  # motion_prior.scale_init: {frame, scale} applied
+        # tracking.vignetting_compensation: keyframe index -> (raw rgb, exposure gain, vignette
+        # params it was corrected with), so early keyframes can be re-corrected
+        self._kf_raw: dict[int, tuple] = {}
 
     # ---------------------------------------------------------------- accessors
 
@@ -243,19 +247,42 @@ class SlamAgent:
             T = res.T_world_cam
             self.last_track = res
         with self.timer("keyframe_decision"):
-            decision: KeyframeDecision = self.keyframer.decide(frame.index, T)
+            decision: KeyframeDecision = self.keyframer.decide(
+                frame.index, T, map_coverage=None if first else getattr(res, "coverage", None))
         if decision.is_keyframe:
             if depth_est is None:
                 with self.timer("depth"):
                     depth_est = self._estimate_depth(frame, gt)
             rgb = np.asarray(frame.rgb)
             gain = 1.0 if first else float(getattr(res, "exposure_gain", 1.0))
-            if gain != 1.0 and self.cfg.tracking.exposure_compensation:
-                # the map keeps one exposure: insert the keyframe at the map's (tracking.exposure_compensation)
-                rgb = np.clip(rgb.astype(np.float32) * gain + 0.5, 0, 255).astype(np.uint8) if rgb.dtype == np.uint8 \
-                    else np.clip(rgb * gain, 0.0, 1.0).astype(rgb.dtype)
+            if not self.cfg.tracking.exposure_compensation:
+                gain = 1.0
+            # the map keeps one exposure and holds radiance: insert the keyframe gain-corrected
+            # (tracking.exposure_compensation) and devignetted (tracking.vignetting_compensation)
+            vig = getattr(self.tracker, "vignette", None)
+            raw = rgb
+            rgb = self.tracker.photometric_correction(raw, gain) if hasattr(self.tracker, "photometric_correction") \
+                else rgb
             kf = Keyframe(frame.index, float(frame.t), T.copy(), rgb,
                           np.asarray(depth_est.depth, dtype=np.float32), depth_est.confidence)
+            if vig is not None:
+                # keyframes inserted before the vignetting estimate settled are re-corrected with
+                # the current one (their raw image and exposure gain are kept for that)
+                p_now = vig.params.copy()
+                kf_raw = self._kf_raw
+                with self._lock:
+                    for old_kf in self.keyframes:
+                        ent = kf_raw.get(old_kf.index)
+                        if ent is None:
+                            continue
+                        raw_o, gain_o, p_o = ent
+                        if np.max(np.abs(vig.log_v(np.array([0.25, 1.0]), p_now)
+                                         - vig.log_v(np.array([0.25, 1.0]), p_o))) \
+                                > self.cfg.tracking.vignetting_recorrect:
+                            old_kf.rgb = self.tracker.photometric_correction(raw_o, gain_o, p_now)
+                            old_kf._cache.clear()
+                            kf_raw[old_kf.index] = (raw_o, gain_o, p_now)
+                kf_raw[kf.index] = (raw, gain, p_now)
             self._insert_keyframe(kf)
             T = kf.T_world_cam.copy()  # local BA may have refined it
             self.records.append(FrameRecord(frame.index, float(frame.t), len(self.keyframes) - 1, np.eye(4),
@@ -266,4 +293,40 @@ class SlamAgent:
             self.records.append(FrameRecord(frame.index, float(frame.t), ref, se3_inverse(T_kf) @ T,
                                             T_prior, False, decision.reason))
         self.prior.update(T, frame.t)
+        take = getattr(self.prior, "take_scale_correction", None)
+        s = take() if take is not None else None
+        if s is not None:
+            T = self._apply_scale_correction(float(s), T)
+        return T
+
+    def _apply_scale_correction(self, s: float, T_last: np.ndarray) -> np.ndarray:
+        """Scale the world about its origin (the first camera) by ``s``: Gaussian means and
+        sizes, keyframe poses and depths, every frame's pose, the keyframer's covisibility
+        points and the prior's state (``motion_prior.scale_init``). Returns ``T_last`` scaled."""
+        import math
+
+        with self._lock:
+            with torch.no_grad():
+                g = self.mapper.gmap
+                g.means.mul_(s)
+                g.log_scales.add_(math.log(s))
+            for kf in self.mapper.keyframes:
+                kf.T_world_cam = kf.T_world_cam.copy()
+                kf.T_world_cam[:3, 3] *= s
+                kf.depth = (np.asarray(kf.depth) * np.float32(s)).astype(np.float32)
+                kf._cache.clear()
+            for r in self.records:
+                r.T_kf_cam = r.T_kf_cam.copy()
+                r.T_kf_cam[:3, 3] *= s
+                r.T_prior = r.T_prior.copy()
+                r.T_prior[:3, 3] *= s
+            if self.keyframer._last_points is not None:
+                self.keyframer._last_points = self.keyframer._last_points * s
+            self.mapper.scene_extent *= s
+            if self._snapshot is not None:
+                self._snapshot = self.mapper.gmap.detach().clone()
+        T = np.asarray(T_last, dtype=np.float64).copy()
+        T[:3, 3] *= s
+        self.prior.rescale(s, T)
+        self.scale_corrections.append({"frame": len(self.records) - 1, "scale": s})
         return T

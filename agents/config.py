@@ -113,6 +113,32 @@ class TrackingConfig:
     exposure_gain_max: float = 4.0
     """Largest exposure gain accepted (ours)."""
 
+    vignetting_compensation: bool = True
+    """Gauss-Newton: estimate the lens's radial vignetting online and remove it from every frame
+    before tracking and from every keyframe before mapping, so the map holds radiance (ours, in
+    the spirit of DSO's photometric calibration; docs/slam.md "Exposure compensation").
+    ``log V(r) = a r^2 + b r^4`` (r = 1 at the farthest image corner from the principal point)
+    is fitted by robust linear least squares to the log-intensity ratios of the same surface
+    points in two *raw* frames ``vignetting_lag_frames`` apart (tracked poses, rendered depth),
+    where the points sit at different radii; a per-pair offset absorbs the exposure change. The
+    normal equations accumulate over the run (the lens is fixed) with a zero-mean prior of std
+    ``vignetting_prior_sigma``. Independent of the map's colours, so a map built from
+    vignetted keyframes cannot bias it. Hall slow-straight ``phone`` (2 seeds): 20.4 -> 4.8 cm
+    (clean 5.3 -> 4.0 cm); measured tables in docs/realism.md "Accuracy"."""
+
+    vignetting_lag_frames: int = 4
+    """Frames between the two images of a vignetting pair (ours): more lag, larger radius changes
+    (more information) but more occlusion and pose error."""
+
+    vignetting_prior_sigma: float = 0.1
+    """Std of the zero-mean prior on the vignetting coefficients a, b (log units) (ours): with
+    too little motion to observe the vignette, the estimate stays at 0 (no correction)."""
+
+    vignetting_recorrect: float = 0.005
+    """Keyframes already in the map are re-corrected with the current vignetting estimate when it
+    changed by more than this (relative, at the corner) since they were last corrected (ours);
+    the first keyframes are inserted before the estimate exists."""
+
     gn_common_cost: bool = True
     """Gauss-Newton: the Levenberg-Marquardt step test compares the Huber cost of the old and new
     pose on the template points inside the image at both (ours). The old test counted points
@@ -400,6 +426,34 @@ class MotionPriorConfig:
     velocity_smoothing: float = 0.5
     """Blend of the finite-difference velocity of the tracked poses and the IMU-propagated
     velocity: 1 = finite difference only, 0 = pure inertial propagation (ours)."""
+    scale_init: bool = False
+    """Visual-inertial scale initialisation (ours, beyond the paper): after gravity is refined,
+    the next ``scale_window_frames`` tracked intervals are aligned to their IMU integrals with the
+    map's metric scale as one more unknown (with velocities and gravity, linear least squares as
+    in VINS-Mono's initialisation); when the scale is observed well enough (``scale_max_std``) and
+    differs from 1 by more than twice its std, the agent rescales its map, keyframes and
+    trajectory once. The first keyframe's depth sets the map's scale, and a metric depth model's
+    per-frame scale error (5 % in ``simulated``) otherwise stays in the whole run."""
+
+    scale_window_frames: int = 30
+    """Tracked intervals in the scale-initialisation window (ours; 3 s at 10 Hz)."""
+
+    scale_max_std: float = 0.02
+    """Largest posterior std of the scale estimate that is applied (ours): a window without
+    enough acceleration leaves the scale unobserved and the map untouched."""
+
+    scale_max_correction: float = 0.3
+    """Largest relative scale correction applied (ours); beyond it the estimate is an outlier."""
+
+    scale_fixed_gravity: bool = False
+    """Scale initialisation with gravity held at the prior's estimate instead of re-estimated (ours)."""
+
+    scale_position_sigma_m: float = 0.01
+    """Std of a tracked position in the scale alignment (ours)."""
+
+    scale_velocity_sigma_mps: float = 0.01
+    """Std of one interval's inertial velocity increment in the scale alignment (ours)."""
+
     velocity_smoothing_aligned: float = 0.2
     """``velocity_smoothing`` once gravity has been refined by the visual-inertial alignment
     (ours): with a good gravity the inertial propagation is the better velocity; the finite

@@ -47,6 +47,16 @@ def backproject_depth(depth: np.ndarray, intr: CameraIntrinsics, mask: np.ndarra
     return X, np.stack([vv, uu], -1)
 
 
+def project_points(points_world: np.ndarray, T_cw: np.ndarray, intr: CameraIntrinsics):
+    """Pinhole projection of world points [N, 3] by T_cam_world ``T_cw`` -> (u, v, z, in_front);
+    u, v are finite everywhere (points behind the camera get a placeholder depth of 1)."""
+    X = points_world @ T_cw[:3, :3].T + T_cw[:3, 3]
+    z = X[:, 2]
+    ok = z > 1e-3
+    zs = np.where(ok, z, 1.0)
+    return intr.fx * X[:, 0] / zs + intr.cx, intr.fy * X[:, 1] / zs + intr.cy, z, ok
+
+
 def covisible_fraction(points_world: np.ndarray, T_world_cam: np.ndarray, intr: CameraIntrinsics,
                        depth_current: np.ndarray | None = None, depth_tolerance: float = 0.1) -> float:
     """Fraction of world points [M, 3] that project inside the image of camera ``T_world_cam``
@@ -55,12 +65,7 @@ def covisible_fraction(points_world: np.ndarray, T_world_cam: np.ndarray, intr: 
     if len(points_world) == 0:
         return 0.0
     T_cw = np.linalg.inv(np.asarray(T_world_cam, dtype=np.float64))
-    X = points_world @ T_cw[:3, :3].T + T_cw[:3, 3]
-    z = X[:, 2]
-    ok = z > 1e-3
-    zs = np.where(ok, z, 1.0)
-    u = intr.fx * X[:, 0] / zs + intr.cx
-    v = intr.fy * X[:, 1] / zs + intr.cy
+    u, v, z, ok = project_points(points_world, T_cw, intr)
     ok &= (u >= -0.5) & (u <= intr.width - 0.5) & (v >= -0.5) & (v <= intr.height - 0.5)
     if depth_current is not None and ok.any():
         ui = np.clip(np.round(u[ok]).astype(int), 0, intr.width - 1)
@@ -115,11 +120,19 @@ class Keyframer:
         T = np.asarray(T_world_cam, dtype=np.float64)
         self._last_points = X @ T[:3, :3].T + T[:3, 3]
 
-    def decide(self, index: int, T_world_cam: np.ndarray, depth_current: np.ndarray | None = None) -> KeyframeDecision:
-        """Is frame ``index`` at pose ``T_world_cam`` a keyframe? (rules in the paper's order)."""
+    def decide(self, index: int, T_world_cam: np.ndarray, depth_current: np.ndarray | None = None,
+               map_coverage: float | None = None) -> KeyframeDecision:
+        """Is frame ``index`` at pose ``T_world_cam`` a keyframe? (rules in the paper's order).
+
+        ``map_coverage``: the fraction of the view the map covered when the frame was tracked;
+        below ``min_map_coverage`` the frame is a keyframe whatever ``s`` says (ours: the view
+        turned into unmapped space, and the next frames would track on a sliver of map)."""
         if self.last_index is None:
             return KeyframeDecision(True, "first")
         gap = int(index) - self.last_index
+        if (gap >= 1 and map_coverage is not None and np.isfinite(map_coverage)
+                and map_coverage < self.cfg.min_map_coverage):
+            return KeyframeDecision(True, "coverage", float(map_coverage))
         if gap < self.min_interval:
             return KeyframeDecision(False, "min_interval")
         if self._force:

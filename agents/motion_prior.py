@@ -99,6 +99,11 @@ class ImuPrior:
         self._grav_done = self.gravity_w is not None
         self._align: list[tuple] = []  # (dt, R_world_imu_i, p_i, p_j, dP, dV) per tracked interval
         self._aligned_final = False
+        self._scale_rows: list[tuple] = []  # the same tuples, for the scale initialisation
+        self._scale_done = not self.cfg.scale_init
+        self.scale_estimate: dict | None = None
+        """The scale initialisation's result (scale, std, applied, intervals), once it ran."""
+        self._scale_pending: float | None = None
         # state at the last tracked frame
         self.t: float | None = None
         self.T_world_imu: np.ndarray | None = None
@@ -233,6 +238,80 @@ class ImuPrior:
             self.v_world = x[3 * m:3 * m + 3]
             self._grav_done = True
 
+    def _estimate_scale(self) -> None:
+        """Weighted linear LS over ``_scale_rows``: unknowns v_0..v_m (IMU frame origin, world),
+        g (3) and the map's metric scale s, from
+        s (p_j - p_i) = v_i dt + 1/2 g dt^2 + R_i dP  and  v_j = v_i + g dt + R_i dV.
+        Positions are in map units, velocities and gravity metric. Posterior std of s from
+        (A^T W A)^-1, inflated by the reduced chi^2 when the residuals exceed the assumed sigmas."""
+        rows = self._scale_rows
+        m = len(rows)
+        self._scale_done = True
+        self._scale_rows = []
+        if m < 5:
+            return
+        nv = m + 1
+        n_x = 3 * nv + 4
+        sp, sv = self.cfg.scale_position_sigma_m, self.cfg.scale_velocity_sigma_mps
+        A, b = [], []
+        for i, (dt, Ri, pi, pj, dP, dV) in enumerate(rows):
+            Ap = np.zeros((3, n_x))
+            Ap[:, 3 * i:3 * i + 3] = -np.eye(3) * dt
+            Ap[:, 3 * nv:3 * nv + 3] = -np.eye(3) * 0.5 * dt * dt
+            Ap[:, -1] = pj - pi
+            A.append(Ap / sp)
+            b.append(Ri @ dP / sp)
+            Av = np.zeros((3, n_x))
+            Av[:, 3 * i:3 * i + 3] = -np.eye(3)
+            Av[:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
+            Av[:, 3 * nv:3 * nv + 3] = -np.eye(3) * dt
+            A.append(Av / sv)
+            b.append(Ri @ dV / sv)
+        A, b = np.vstack(A), np.concatenate(b)
+        if self.cfg.scale_fixed_gravity and self.gravity_w is not None:
+            # gravity known (accel mean + the refinement): move its columns to the right-hand side
+            gcols = slice(3 * nv, 3 * nv + 3)
+            b = b - A[:, gcols] @ self.gravity_w
+            A = np.delete(A, np.s_[3 * nv:3 * nv + 3], axis=1)
+            n_x -= 3
+        H = A.T @ A
+        try:
+            cov = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return
+        x = cov @ (A.T @ b)
+        r = A @ x - b
+        dof = max(len(b) - n_x, 1)
+        chi2 = float(r @ r) / dof
+        s_hat = float(x[-1])
+        std = float(np.sqrt(max(cov[-1, -1], 0.0) * max(chi2, 1.0)))
+        ok = (np.isfinite(s_hat) and s_hat > 0 and std <= self.cfg.scale_max_std
+              and abs(s_hat - 1.0) > 2.0 * std and abs(s_hat - 1.0) <= self.cfg.scale_max_correction)
+        self.scale_estimate = {"scale": s_hat, "std": std, "chi2": chi2, "intervals": m, "applied": bool(ok)}
+        if ok:
+            self._scale_pending = s_hat
+            self.v_world = x[3 * m:3 * m + 3].copy()  # metric already
+
+    def take_scale_correction(self) -> float | None:
+        """The map scale factor to apply now (once), or None. The caller rescales its map and
+        trajectory by it and calls :meth:`rescale`."""
+        s, self._scale_pending = self._scale_pending, None
+        return s
+
+    def rescale(self, s: float, T_world_cam: np.ndarray) -> None:
+        """The world was scaled by ``s`` about its origin; ``T_world_cam`` is the last tracked
+        camera pose after the scaling. Velocity was set metric by the estimate."""
+        if self.T_world_imu is None:
+            return
+        self.T_world_imu = np.asarray(T_world_cam, dtype=np.float64) @ self.T_cam_imu
+        hist = []
+        for t, T in self._hist:
+            Tc = T @ self.T_imu_cam
+            Tc = Tc.copy()
+            Tc[:3, 3] *= s
+            hist.append((t, Tc @ self.T_cam_imu))
+        self._hist = hist
+
     # ------------------------------------------------------------ interface
 
     def predict(self, frame: Frame) -> np.ndarray:
@@ -311,6 +390,9 @@ class ImuPrior:
             refine > 0 or self.cfg.gravity_init == "tracked")
         if collecting:
             self._align.append((dt, pend["R0"], p0, p1, pend["dP"], pend["dV"]))
+        if not self._scale_done:
+            # from the first interval: the start is where a walk accelerates (the scale's signal)
+            self._scale_rows.append((dt, pend["R0"], p0, p1, pend["dP"], pend["dV"]))
         if self.gravity_w is None:
             a = 1.0  # without gravity the inertial propagation is meaningless
         self.v_world = a * v_fd + (1.0 - a) * v_in
@@ -331,6 +413,8 @@ class ImuPrior:
             elif refine <= 0 and self.gravity_w is not None:
                 self._aligned_final = True
                 self._align = []
+        if not self._scale_done and len(self._scale_rows) >= self.cfg.scale_window_frames:
+            self._estimate_scale()
         self._pending = None
 
 

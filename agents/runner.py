@@ -223,6 +223,8 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "depth_model_uses_ground_truth": bool(model.uses_ground_truth),
         "depth_calls": agent.depth_calls,
         "motion_prior": cfg.motion_prior.kind,
+        # motion_prior.scale_init: the estimate (scale, std, chi2, intervals, applied) or None
+        "scale_init": getattr(agent.prior, "scale_estimate", None),
         "tracking_method": cfg.tracking.method,
         "mapping_steps": agent.mapper.stats.steps,
         "dataset": str(dataset_dir),

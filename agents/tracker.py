@@ -24,6 +24,11 @@ The depth term: the paper runs the depth model only at keyframes, and the keyfra
 comes after tracking, so by default tracking is photometric only (``lambda_D`` applies when
 a depth estimate is given, i.e. with ``tracking.depth_every_frame``). GN uses no depth term.
 
+Photometric corrections (GN, ours): a global exposure gain against the model
+(``tracking.exposure_compensation``) and an online radial vignetting estimate from pairs of raw
+frames (:class:`VignetteEstimator`, ``tracking.vignetting_compensation``); frames are tracked and
+keyframes inserted corrected (:meth:`Tracker.photometric_correction`), so the map holds radiance.
+
 The pose convention is that of the render contract: the camera used is
 ``T_cam_world' = se3_exp(delta) @ inv(T_world_cam)``.
 """
@@ -40,7 +45,8 @@ from cgsim.types import CameraIntrinsics
 
 from .config import TrackingConfig
 
-__all__ = ["Tracker", "TrackResult", "opacity_mask", "to_gray", "resize_image"]
+__all__ = ["Tracker", "TrackResult", "VignetteEstimator", "opacity_mask", "to_gray", "resize_image",
+           "radius2_map"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,6 +60,13 @@ class TrackResult:
     converged: bool
     exposure_gain: float = 1.0
     """Gain that maps this frame's intensities onto the map's (``tracking.exposure_compensation``)."""
+    coverage: float = float("nan")
+    """Fraction of the image the map covers at the prior pose (the tracking mask of the first
+    render, gauss_newton): how much of the view the map explains; drives
+    ``keyframe.min_map_coverage``."""
+    vignetting: tuple = (0.0, 0.0)
+    """(a, b) of the vignetting estimate ``log V(r) = a r^2 + b r^4`` this frame was tracked with
+    (``tracking.vignetting_compensation``)."""
 
 
 def to_gray(rgb: np.ndarray) -> np.ndarray:
@@ -91,6 +104,150 @@ def _render(gmap, T_world_cam, intr: CameraIntrinsics, backend: str, **kw):
                   backend=backend, **kw)
 
 
+def radius2_map(intr: CameraIntrinsics, width: int | None = None, height: int | None = None) -> np.ndarray:
+    """[H, W] float32 squared radius from the principal point, 1 at the farthest image corner
+    (the vignetting model's r^2); ``width``/``height`` other than the intrinsics' rescale them."""
+    w, h = width or intr.width, height or intr.height
+    sx, sy = w / intr.width, h / intr.height
+    cx, cy = intr.cx * sx, intr.cy * sy
+    rmax2 = max((px - cx) ** 2 + (py - cy) ** 2 for px in (0, w - 1) for py in (0, h - 1))
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    return (((xx - cx) ** 2 + (yy - cy) ** 2) / rmax2).astype(np.float32)
+
+
+class VignetteEstimator:
+    """Online radial vignetting ``log V(r) = a r^2 + b r^4`` from pairs of raw frames (ours).
+
+    For the surface points of a frame's template (rendered depth at the prior, back-projected to
+    the world), the raw intensities in this frame and in the frame ``lag`` earlier (both at their
+    tracked poses) satisfy ``log I_k - log I_j = log(g_k / g_j) + f(r_k) - f(r_j)``: linear in
+    (a, b) with a per-pair offset (the exposure change), which is eliminated by centring each
+    pair's regressors and targets (its Schur complement). Robust (median / MAD, Huber, 4-sigma
+    cut) and weighted against image gradients (where a small pose error changes the sampled
+    intensity). Each pair's information is capped at ``n_eff`` independent points (neighbouring
+    residuals share pose and depth errors); the normal equations accumulate over the whole run
+    with a zero-mean prior. Nothing here reads the map's colours.
+    """
+
+    def __init__(self, intr: CameraIntrinsics, lag: int = 4, prior_sigma: float = 0.1, n_eff: float = 200.0,
+                 grad_scale: float = 0.03, stride: int = 2):
+        from collections import deque
+
+        self.intr = intr
+        self.lag = max(int(lag), 1)
+        self.H = np.eye(2) / max(prior_sigma, 1e-6) ** 2
+        self.g = np.zeros(2)
+        self.params = np.zeros(2)
+        self.n_eff = n_eff
+        self.grad_scale = grad_scale
+        self.stride = max(int(stride), 1)
+        self.pairs = 0
+        self._hist: deque = deque(maxlen=self.lag)
+        self._r2 = radius2_map(intr)
+
+    def log_v(self, r2: np.ndarray, params=None) -> np.ndarray:
+        a, b = self.params if params is None else params
+        return (a * r2 + b * r2 * r2).astype(np.float32)
+
+    def correction(self, width: int | None = None, height: int | None = None, params=None) -> np.ndarray:
+        """[H, W] float32 factor 1 / V(r) that devignettes an image of that size."""
+        r2 = self._r2 if width in (None, self.intr.width) and height in (None, self.intr.height) \
+            else radius2_map(self.intr, width, height)
+        return np.exp(-self.log_v(r2, params)).astype(np.float32)
+
+    def _sample(self, img, gm, P_w, T_cw):
+        """Project world points P_w [N, 3] with T_cw; bilinear samples of img and gm, r^2, valid."""
+        from .keyframer import project_points
+
+        u, v, _, ok = project_points(P_w, T_cw, self.intr)
+        h, w = img.shape
+        ok &= (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
+        u, v = np.where(ok, u, 1.0), np.where(ok, v, 1.0)
+        x0, y0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        fx_, fy_ = u - x0, v - y0
+
+        def bil(a):
+            return ((1 - fx_) * (1 - fy_) * a[y0, x0] + fx_ * (1 - fy_) * a[y0, x0 + 1]
+                    + (1 - fx_) * fy_ * a[y0 + 1, x0] + fx_ * fy_ * a[y0 + 1, x0 + 1])
+
+        cx, cy = self.intr.cx, self.intr.cy
+        rmax2 = max((px - cx) ** 2 + (py - cy) ** 2 for px in (0, w - 1) for py in (0, h - 1))
+        r2 = ((u - cx) ** 2 + (v - cy) ** 2) / rmax2
+        return bil(img), bil(gm), r2, ok
+
+    @staticmethod
+    def _rel_grad(gray):
+        import cv2
+
+        gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / 8.0)
+        gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / 8.0)
+        return (np.sqrt(gx * gx + gy * gy) / np.maximum(gray, 0.02)).astype(np.float32)
+
+    def observe(self, gray_raw: np.ndarray, T_cw: np.ndarray, P_w: np.ndarray | None,
+                depth: np.ndarray | None = None, T_cw_depth: np.ndarray | None = None) -> bool:
+        """Add the pair (this frame, the frame ``lag`` earlier); P_w [N, 3] world points of this
+        frame's template. ``depth`` [H, W] (rendered at ``T_cw_depth``, default ``T_cw``) lets
+        later frames drop points this one does not see (occlusion test, 3 %). Returns whether a
+        pair was added. Then remember this frame."""
+        gray_raw = np.asarray(gray_raw, np.float32)
+        if gray_raw.shape != (self.intr.height, self.intr.width):
+            return False
+        gm = self._rel_grad(gray_raw)
+        added = False
+        if P_w is not None and len(P_w) >= 200 and len(self._hist) == self.lag:
+            added = self._add_pair(gray_raw, gm, T_cw, *self._hist[0], P_w)
+        T_cw = np.asarray(T_cw, np.float64).copy()
+        self._hist.append((gray_raw, gm, T_cw, None if depth is None else np.asarray(depth, np.float32),
+                           T_cw if T_cw_depth is None else np.asarray(T_cw_depth, np.float64).copy()))
+        return added
+
+    def _visible(self, P_w, depth, T_cw):
+        """Points whose depth in the view ``T_cw`` agrees with the rendered ``depth`` there (3 %)."""
+        intr = self.intr
+        Xc = P_w @ T_cw[:3, :3].T + T_cw[:3, 3]
+        z = Xc[:, 2]
+        zs = np.where(z > 1e-3, z, 1.0)
+        u = np.rint(intr.fx * Xc[:, 0] / zs + intr.cx).astype(np.int64)
+        v = np.rint(intr.fy * Xc[:, 1] / zs + intr.cy).astype(np.int64)
+        h, w = depth.shape
+        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        d = depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]
+        return inside & (d > 1e-3) & (np.abs(z / np.maximum(d, 1e-3) - 1.0) < 0.03)
+
+    def _add_pair(self, img_k, gm_k, T_k, img_j, gm_j, T_j, dep_j, T_dep_j, P_w) -> bool:
+        Ik, Gk, r2k, okk = self._sample(img_k, gm_k, P_w, T_k)
+        Ij, Gj, r2j, okj = self._sample(img_j, gm_j, P_w, T_j)
+        ok = okk & okj & (Ik > 0.03) & (Ik < 0.97) & (Ij > 0.03) & (Ij < 0.97)
+        if dep_j is not None:
+            ok &= self._visible(P_w, dep_j, T_dep_j)
+        if ok.sum() < 200:
+            return False
+        d = np.log(Ik[ok]) - np.log(Ij[ok])
+        X = np.stack([r2k[ok] - r2j[ok], r2k[ok] ** 2 - r2j[ok] ** 2], -1)
+        wg = 1.0 / (1.0 + (Gk[ok] ** 2 + Gj[ok] ** 2) / self.grad_scale ** 2)
+        # robust scale of the residual against the current estimate (offset removed by the median)
+        e = d - X @ self.params
+        e = e - np.median(e)
+        sig = max(1.4826 * float(np.median(np.abs(e))), 1e-3)
+        k = 1.5 * sig
+        ae = np.abs(e)
+        w = wg * np.where(ae <= k, 1.0, k / np.maximum(ae, 1e-12)) * (ae < 4.0 * sig)
+        ws = float(w.sum())
+        if ws <= 1e-6:
+            return False
+        Xc = X - (w @ X) / ws
+        dc = d - float(w @ d) / ws
+        Hp = (Xc * w[:, None]).T @ Xc
+        gp = (Xc * w[:, None]).T @ dc
+        # information of this pair: weighted LSQ / sigma^2, scaled to n_eff independent points
+        scale = min(1.0, self.n_eff / float(ok.sum())) / sig ** 2
+        self.H += scale * Hp
+        self.g += scale * gp
+        self.params = np.linalg.solve(self.H, self.g)
+        self.pairs += 1
+        return True
+
+
 class Tracker:
     """Pose tracking (see module docstring). ``intrinsics`` are those of the full-size images."""
 
@@ -98,6 +255,22 @@ class Tracker:
         self.cfg = config
         self.intr = intrinsics
         self.backend = backend
+        self.vignette = (VignetteEstimator(intrinsics, config.vignetting_lag_frames, config.vignetting_prior_sigma)
+                         if config.vignetting_compensation else None)
+        self._vig_obs = None  # (raw gray, world points of the last template) for the estimator
+
+    def photometric_correction(self, rgb: np.ndarray, gain: float = 1.0, params=None) -> np.ndarray:
+        """``rgb`` [H, W, 3] (uint8 or float 0..1) with the exposure ``gain`` and the vignetting
+        estimate (or ``params`` (a, b)) removed: the keyframe as the map should hold it."""
+        x = np.asarray(rgb)
+        f = np.float32(gain)
+        if self.vignette is not None:
+            f = self.vignette.correction(x.shape[1], x.shape[0], params)[..., None] * f
+        if np.all(f == 1.0):
+            return x
+        if x.dtype == np.uint8:
+            return np.clip(x.astype(np.float32) * f + 0.5, 0, 255).astype(np.uint8)
+        return np.clip(x * f, 0.0, 1.0).astype(x.dtype)
 
     def _level_intrinsics(self, factor: int) -> CameraIntrinsics:
         return self.intr if factor == 1 else self.intr.scaled(1.0 / factor)
@@ -130,8 +303,12 @@ class Tracker:
                                        / 2.0, -1.0, 1.0))) if np.all(np.isfinite(res.T_world_cam)) else np.inf
         if (not np.all(np.isfinite(res.T_world_cam)) or dev > self.cfg.max_prior_deviation_m
                 or rdev > self.cfg.max_prior_deviation_rad):
-            return TrackResult(np.asarray(T_init, dtype=np.float64).copy(), res.loss, res.iterations,
-                               res.renders, False, res.exposure_gain)
+            res = TrackResult(np.asarray(T_init, dtype=np.float64).copy(), res.loss, res.iterations,
+                              res.renders, False, res.exposure_gain, res.coverage, res.vignetting)
+        if self.vignette is not None and self._vig_obs is not None:
+            gray_raw, P_w, dep, T_cw_dep = self._vig_obs
+            self.vignette.observe(gray_raw, se3_inverse(res.T_world_cam), P_w, dep, T_cw_dep)
+        self._vig_obs = None
         return res
 
     # ------------------------------------------------------------------ adam (paper)
@@ -252,6 +429,12 @@ class Tracker:
 
         cfg = self.cfg
         gray_full = to_gray(rgb)
+        gray_raw = gray_full
+        vig = (0.0, 0.0)
+        if self.vignette is not None:
+            vig = tuple(float(x) for x in self.vignette.params)
+            if vig != (0.0, 0.0) and gray_full.shape == (self.intr.height, self.intr.width):
+                gray_full = (gray_full * self.vignette.correction()).astype(np.float32)
         T_cw = se3_inverse(np.asarray(T_init, dtype=np.float64))
         T_wc_prior = np.asarray(T_init, dtype=np.float64)  # inverse of the prior T_cw
         gmap = gmap.detach()
@@ -268,6 +451,11 @@ class Tracker:
             if depth_scale != 1.0:
                 tmpl = (tmpl[0], tmpl[1] * np.float32(depth_scale), tmpl[2])
             renders += 1
+            if pass_ == 0:
+                coverage = float(np.mean(tmpl[2]))
+                if self.vignette is not None:
+                    self._vig_obs = (gray_raw, self._world_points(tmpl, T_cw, intr0),
+                                     tmpl[1] if tmpl[1].shape == gray_raw.shape else None, T_cw.copy())
             if pass_ == 0 and cfg.exposure_compensation:
                 gain = self._exposure_gain(gray_full, tmpl[0], tmpl[2])
                 if gain != 1.0:
@@ -370,7 +558,22 @@ class Tracker:
                     if np.linalg.norm(xi) < cfg.gn_min_update:
                         converged = True
                         break
-        return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged, gain)
+        return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged, gain, coverage, vig)
+
+    def _world_points(self, tmpl, T_cw, intr: CameraIntrinsics):
+        """World points [N, 3] of every ``stride``-th template pixel (vignetting estimator), or None
+        when the template is not at the images' resolution."""
+        gray, dep, m = tmpl
+        if gray.shape != (self.intr.height, self.intr.width) or self.vignette is None:
+            return None
+        st = self.vignette.stride
+        mm = np.zeros_like(m)
+        mm[::st, ::st] = m[::st, ::st]
+        vv, uu = np.nonzero(mm)
+        z = dep[vv, uu].astype(np.float64)
+        Xc = np.stack([(uu - intr.cx) / intr.fx * z, (vv - intr.cy) / intr.fy * z, z], -1)
+        T_wc = se3_inverse(T_cw)
+        return Xc @ T_wc[:3, :3].T + T_wc[:3, 3]
 
     def _exposure_gain(self, gray_full: np.ndarray, t_gray: np.ndarray, t_m: np.ndarray) -> float:
         """Global gain g with g * frame ~ model over the template's opaque pixels: the ratio of

@@ -15,7 +15,10 @@ against the exact ``render`` method (one render per time sample) and against the
 ``ate``: builds each case of benchmarks/slam.py (same scene, profile, seconds, 160x120,
 10 Hz, seed) with ``cgsim dataset --preset P`` into ``--cache`` and runs
 ``agents.runner.run_slam`` on it (IMU prior, simulated depth by default), printing ATE per
-preset and the ratio to ``clean``.
+preset and the ratio to ``clean``. Presets: any ``cgsim dataset --preset`` name (clean, phone,
+harsh, ``camera.<knob>`` = one knob at harsh strength) or ``phone.camera.<knob>`` /
+``phone.imu.<knob>`` (one knob at its phone strength). ``--cfg`` overrides the SLAM config (JSON)
+and ``--tag`` labels the runs, for before/after comparisons on the same datasets.
 """
 
 from __future__ import annotations
@@ -146,6 +149,25 @@ def warp_accuracy(base, frames: int) -> list[dict]:
 
 
 # ----------------------------------------------------------------------------- ATE
+_PHONE_KNOB = r"""
+import sys
+import cgsim.sim.realism as R
+name = {name!r}
+kind, _, knob = name[len("phone."):].partition(".")
+ph = R.PRESETS["phone"]
+if kind == "camera":
+    R.PRESETS[name] = R.Preset(name, "phone camera knob alone", R.CameraEffects(**{{knob: getattr(ph.camera, knob)}}),
+                               R.ImuEffects())
+else:
+    R.PRESETS[name] = R.Preset(name, "phone IMU knob alone", R.CameraEffects(),
+                               R.ImuEffects(**{{knob: getattr(ph.imu, knob)}}))
+from cgsim.cli.main import main
+sys.exit(main({argv!r}))
+"""
+"""``--presets phone.camera.vignetting`` etc.: one knob of ``phone`` alone, at its phone strength
+(``camera.<knob>`` names are the knob alone at its *harsh* strength)."""
+
+
 def build_dataset(case: str, preset: str, seed: int, cache: Path) -> Path:
     from slam import CASES
 
@@ -154,11 +176,16 @@ def build_dataset(case: str, preset: str, seed: int, cache: Path) -> Path:
     agent = root / "agent_0"
     if (agent / "rgb.txt").exists():
         return agent
-    cmd = [sys.executable, "-m", "cgsim.cli.main", "dataset", "--scene", spec["scene"], "--agents", "1",
+    cli = ["dataset", "--scene", spec["scene"], "--agents", "1",
            "--profile", spec["profile"], "--seconds", str(spec["seconds"]), "--seed", str(seed),
            "--out", str(root), "--quiet"]
     if preset != "none":
-        cmd += ["--preset", preset]
+        cli += ["--preset", preset]
+    if preset.startswith("phone."):
+        # one knob alone at its *phone* strength: registered as a preset in the child process only
+        cmd = [sys.executable, "-c", _PHONE_KNOB.format(name=preset, argv=cli)]
+    else:
+        cmd = [sys.executable, "-m", "cgsim.cli.main", *cli]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     print("building", case, preset, ":", " ".join(cmd[1:]), flush=True)
     subprocess.run(cmd, check=True, cwd=ROOT, env=env)
@@ -175,8 +202,12 @@ def ate(args) -> dict:
             for preset in args.presets.split(","):
                 ds = build_dataset(case, preset, seed, cache)
                 t0 = time.time()
-                m = run_case(ds, cache / "runs" / f"{case}_{preset}_s{seed}", args.prior, args.depth, {}, False, None)
-                rows.append({"case": case, "seed": seed, "preset": preset, "wall_s": time.time() - t0,
+                cfg = json.loads(args.cfg) if args.cfg else {}
+                tag = f"_{args.tag}" if args.tag else ""
+                m = run_case(ds, cache / "runs" / f"{case}_{preset}_s{seed}{tag}", args.prior, args.depth, cfg,
+                             False, None)
+                rows.append({"case": case, "seed": seed, "preset": preset, "tag": args.tag, "cfg": cfg,
+                             "wall_s": time.time() - t0,
                              "ate_rmse_m": m["ate_rmse_m"], "ate_rmse_sim3_m": m.get("ate_rmse_sim3_m"),
                              "sim3_scale": m.get("sim3_scale"), "psnr_db": m.get("psnr_db"),
                              "keyframes": m.get("keyframes"), "frames": m.get("frames")})
@@ -185,7 +216,30 @@ def ate(args) -> dict:
                       f"PSNR {m.get('psnr_db', float('nan')):5.1f}", flush=True)
     print()
     print(ate_table(rows))
+    print()
+    print(ate_summary(rows))
     return {"rows": rows, "prior": args.prior, "depth": args.depth}
+
+
+def ate_summary(rows: list[dict]) -> str:
+    """Per case and preset (other than clean): mean ATE over the seeds, the ratio of the means to
+    clean's, and the worst single-seed ratio (the issue-#8 criterion: phone within 1.5x clean)."""
+    import numpy as np
+
+    lines = ["| case | preset | seeds | mean clean ATE cm | mean ATE cm | ratio of means | worst seed ratio |",
+             "|---|---|---|---|---|---|---|"]
+    for case in dict.fromkeys(r["case"] for r in rows):
+        clean = {r["seed"]: r["ate_rmse_m"] for r in rows if r["case"] == case and r["preset"] == "clean"}
+        for preset in dict.fromkeys(r["preset"] for r in rows if r["case"] == case and r["preset"] != "clean"):
+            by = {r["seed"]: r["ate_rmse_m"] for r in rows if r["case"] == case and r["preset"] == preset}
+            seeds = [k for k in by if k in clean]
+            if not seeds:
+                continue
+            mc, mp = float(np.mean([clean[k] for k in seeds])), float(np.mean([by[k] for k in seeds]))
+            worst = max(by[k] / clean[k] for k in seeds)
+            lines.append(f"| {case} | {preset} | {len(seeds)} | {100 * mc:.2f} | {100 * mp:.2f} | "
+                         f"{mp / mc:.2f}x | {worst:.2f}x |")
+    return "\n".join(lines)
 
 
 def ate_table(rows: list[dict]) -> str:
@@ -225,6 +279,9 @@ def main(argv=None) -> int:
     a.add_argument("--prior", default="imu")
     a.add_argument("--depth", default="simulated")
     a.add_argument("--cache", default="/tmp/cgsim_realism_bench")
+    a.add_argument("--cfg", default=None, help="SlamConfig overrides as JSON, e.g. "
+                   "'{\"tracking\": {\"vignetting_compensation\": false}}'")
+    a.add_argument("--tag", default="", help="label of this configuration (run folder suffix, JSON rows)")
     a.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     info = {"argv": sys.argv[1:], "machine_before": _machine()}

@@ -61,3 +61,14 @@ def test_covisible_fraction_occlusion():
     occluder = np.full((48, 64), 1.0, np.float32)
     assert covisible_fraction(pts, np.eye(4), INTR, occluder) == 0.0
     assert covisible_fraction(pts, se3_exp(np.array([0, 0, 0, 0, np.pi, 0])), INTR) == 0.0  # facing away
+
+
+def test_coverage_drop_keyframe_overrides_min_interval():
+    off = _kfr()                                    # default: rule off
+    assert off.decide(1, np.eye(4), map_coverage=0.05).reason == "min_interval"
+    k = _kfr(min_map_coverage=0.4)
+    d = k.decide(1, np.eye(4), map_coverage=0.3)    # within s, but the map covers 30 % of the view
+    assert d.is_keyframe and d.reason == "coverage" and d.covisibility == pytest.approx(0.3)
+    assert k.decide(1, np.eye(4), map_coverage=0.5).reason == "min_interval"
+    assert k.decide(1, np.eye(4), map_coverage=float("nan")).reason == "min_interval"
+    assert k.decide(0, np.eye(4), map_coverage=0.0).reason == "min_interval"   # the keyframe itself

@@ -108,3 +108,40 @@ def test_constant_velocity_extrapolates_exactly():
         T = T @ step
     np.testing.assert_allclose(cv.predict(Frame(3, 0.3, np.zeros((1, 1, 3), np.uint8), ImuSamples.empty())), T,
                                atol=1e-12)
+
+
+@pytest.mark.parametrize("map_scale", [0.9, 1.0])
+def test_scale_init_recovers_the_map_scale_from_exact_poses(map_scale):
+    """Poses fed in a map that is ``map_scale`` times the metric world: the visual-inertial
+    alignment returns 1 / map_scale, and applies it only when it is not 1 within its std."""
+    fps = 20.0
+    cfg = MotionPriorConfig(scale_init=True, scale_window_frames=40, scale_velocity_sigma_mps=0.001,
+                            scale_position_sigma_m=0.0005, scale_max_std=0.06)
+    prior = ImuPrior(T_CAM_IMU, cfg)
+    prev_t = -0.5
+    for i, t in enumerate(np.arange(0, 45) / fps):
+        prior.predict(Frame(i, t, np.zeros((2, 2, 3), np.uint8), _imu(prev_t, t)))
+        prev_t = t
+        T = _cam_pose_in_map(t).copy()
+        T[:3, 3] *= map_scale
+        prior.update(T, t)
+        if prior.scale_estimate is not None:
+            break
+    est = prior.scale_estimate
+    assert est is not None and est["intervals"] == 40
+    assert est["scale"] == pytest.approx(1.0 / map_scale, rel=5e-3), est
+    assert est["std"] < 0.06
+    s = prior.take_scale_correction()
+    assert (s is not None) == (map_scale != 1.0) == est["applied"]
+    assert prior.take_scale_correction() is None            # once
+    if s is not None:   # after the rescale the prior predicts in the corrected (metric) map
+        T_now = _cam_pose_in_map(t).copy()
+        T_now[:3, 3] *= map_scale * s
+        prior.rescale(s, T_now)
+        t1 = t + 1 / fps
+        T_pred = prior.predict(Frame(99, t1, np.zeros((2, 2, 3), np.uint8), _imu(t, t1)))
+        assert np.linalg.norm(T_pred[:3, 3] - _cam_pose_in_map(t1)[:3, 3]) < 5e-3
+
+
+def test_scale_init_is_off_by_default():
+    assert not MotionPriorConfig().scale_init

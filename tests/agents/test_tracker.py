@@ -142,3 +142,17 @@ def test_gauss_newton_compensates_a_global_exposure_change(scene):
     assert et < max(2 * et0, 3e-3) and er < 0.15, (et, er, et0)
     off = Tracker(TrackingConfig(method="gauss_newton", downscale=1, exposure_compensation=False), INTR)
     assert off.track(g, dark, T0).exposure_gain == 1.0
+
+
+def test_gauss_newton_reports_map_coverage(scene):
+    """TrackResult.coverage is the tracked fraction of the view; a map of its left half covers less."""
+    g, rgb = scene
+    trk = Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR)
+    full = trk.track(g, rgb, T_A).coverage
+    T_cw = np.linalg.inv(T_A)
+    x_cam = g.means.detach().numpy().astype(np.float64) @ T_cw[:3, :3].T + T_cw[:3, 3]
+    keep = torch.from_numpy(x_cam[:, 0] < 0.0)       # the left half of the view only
+    sparse = GaussianMap(g.means[keep], g.quats[keep], g.log_scales[keep], g.opacity_logits[keep], g.colors[keep])
+    part = trk.track(sparse, rgb, T_A).coverage
+    assert 0.5 < full <= 1.0, full
+    assert 0.2 * full < part < 0.75 * full, (part, full)
