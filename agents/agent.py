@@ -323,6 +323,9 @@ class SlamAgent:
             if self.keyframer._last_points is not None:
                 self.keyframer._last_points = self.keyframer._last_points * s
             self.mapper.scene_extent *= s
+            vig = getattr(self.tracker, "vignette", None)
+            if vig is not None:
+                vig._hist.clear()  # its frame pairs hold poses and depths in the old scale
             if self._snapshot is not None:
                 self._snapshot = self.mapper.gmap.detach().clone()
         T = np.asarray(T_last, dtype=np.float64).copy()

@@ -101,6 +101,14 @@ class ImuPrior:
         self._aligned_final = False
         self._scale_rows: list[tuple] = []  # the same tuples, for the scale initialisation
         self._scale_done = not self.cfg.scale_init
+        if self.cfg.scale_init:
+            sp, sv = self.cfg.scale_position_sigma_m, self.cfg.scale_velocity_sigma_mps
+            if not (np.isfinite(sp) and np.isfinite(sv) and sp > 0 and sv > 0):
+                raise ValueError("motion_prior.scale_position_sigma_m and scale_velocity_sigma_mps must be "
+                                 f"positive, got {sp!r} and {sv!r}")
+            if self.cfg.scale_window_frames < 5:
+                raise ValueError("motion_prior.scale_window_frames must be >= 5 (5 intervals at least "
+                                 f"constrain the scale), got {self.cfg.scale_window_frames!r}")
         self.scale_estimate: dict | None = None
         """The scale initialisation's result (scale, std, applied, intervals), once it ran."""
         self._scale_pending: float | None = None

@@ -361,6 +361,9 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
 
         pool = ThreadPoolExecutor(max_workers=int(cfg.workers), thread_name_prefix="candidates")
     pending: dict = {}
+    import threading
+
+    depth_lock = threading.Lock()
 
     def fkey(s, k):
         return ("f", s.agent, int(k), cfg.feature, cfg.max_features, cfg.min_width)
@@ -369,7 +372,11 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
         return extract_features(s.images[k], cfg.feature, cfg.max_features, cfg.min_width)
 
     def _depth(s, k):
-        return s.keyframe_depth(k, cfg.min_depth_m, source=cfg.depth_source)
+        # one render at a time: the numba kernels may run with their own thread pool, and its
+        # workqueue layer aborts the process on concurrent entry (a feature extraction still
+        # overlaps a render)
+        with depth_lock:
+            return s.keyframe_depth(k, cfg.min_depth_m, source=cfg.depth_source)
 
     def prefetch(n):
         if pool is None or n >= len(proposals):

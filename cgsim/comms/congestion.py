@@ -217,7 +217,9 @@ class BbrLite:
             return
         # Credit left over from a coarse poll step (or idle time) is kept up to the slack, so a
         # sender polled every few ms still reaches the rate, and after idle sends a short burst.
-        slack = max(self.pacing_slack_s, 1.5 * poll_gap, 2.0 * self.mss / rate)
+        # (the poll-gap term is capped: one long stall of the caller must not turn into seconds
+        # of unpaced credit)
+        slack = max(self.pacing_slack_s, min(1.5 * poll_gap, 0.5), 2.0 * self.mss / rate)
         # The priority lane charges the pacer too (bulk yields), but its debt is capped at the
         # slack: a burst of small messages never holds the bulk lane for more than that.
         self.next_send_time = min(max(self.next_send_time, now - slack) + nbytes / rate, now + slack)

@@ -145,3 +145,10 @@ def test_scale_init_recovers_the_map_scale_from_exact_poses(map_scale):
 
 def test_scale_init_is_off_by_default():
     assert not MotionPriorConfig().scale_init
+
+
+@pytest.mark.parametrize("bad", [dict(scale_position_sigma_m=0.0), dict(scale_velocity_sigma_mps=float("nan")),
+                                 dict(scale_window_frames=3)])
+def test_scale_init_rejects_bad_settings_at_construction(bad):
+    with pytest.raises(ValueError, match="motion_prior.scale_"):
+        ImuPrior(T_CAM_IMU, MotionPriorConfig(scale_init=True, **bad))
