@@ -248,7 +248,7 @@ class SlamAgent:
             self.last_track = res
         with self.timer("keyframe_decision"):
             decision: KeyframeDecision = self.keyframer.decide(
-                frame.index, T, map_coverage=None if first else getattr(res, "coverage", None))
+                frame.index, T, map_coverage=None if first else res.coverage)
         if decision.is_keyframe:
             if depth_est is None:
                 with self.timer("depth"):
@@ -259,10 +259,9 @@ class SlamAgent:
                 gain = 1.0
             # the map keeps one exposure and holds radiance: insert the keyframe gain-corrected
             # (tracking.exposure_compensation) and devignetted (tracking.vignetting_compensation)
-            vig = getattr(self.tracker, "vignette", None)
+            vig = self.tracker.vignette
             raw = rgb
-            rgb = self.tracker.photometric_correction(raw, gain) if hasattr(self.tracker, "photometric_correction") \
-                else rgb
+            rgb = self.tracker.photometric_correction(raw, gain)
             kf = Keyframe(frame.index, float(frame.t), T.copy(), rgb,
                           np.asarray(depth_est.depth, dtype=np.float32), depth_est.confidence)
             if vig is not None:
@@ -323,9 +322,8 @@ class SlamAgent:
             if self.keyframer._last_points is not None:
                 self.keyframer._last_points = self.keyframer._last_points * s
             self.mapper.scene_extent *= s
-            vig = getattr(self.tracker, "vignette", None)
-            if vig is not None:
-                vig._hist.clear()  # its frame pairs hold poses and depths in the old scale
+            if self.tracker.vignette is not None:
+                self.tracker.vignette._hist.clear()  # its frame pairs hold poses and depths in the old scale
             if self._snapshot is not None:
                 self._snapshot = self.mapper.gmap.detach().clone()
         T = np.asarray(T_last, dtype=np.float64).copy()

@@ -219,27 +219,40 @@ class ImuPrior:
             if n > 1e-6:
                 self.gravity_w = -f_w / n * self.cfg.gravity_magnitude
 
+    @staticmethod
+    def _vi_system(rows: list[tuple], with_scale: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Linear visual-inertial alignment of tracked intervals ``(dt, R_i, p_i, p_j, dP, dV)``:
+        unknowns v_0..v_m (IMU origin, world), g (3) and, ``with_scale``, the map's metric scale s:
+            v_i dt + 1/2 g dt^2 = s (p_j - p_i) - R_i dP    (s = 1 known without ``with_scale``)
+            v_j - v_i - g dt = R_i dV
+        Returns (A [6m, 3(m+1)+3(+1)], b), a position and a velocity block per interval."""
+        m = len(rows)
+        nv = m + 1
+        n_x = 3 * nv + 3 + int(with_scale)
+        A = np.zeros((6 * m, n_x))
+        b = np.zeros(6 * m)
+        gc = slice(3 * nv, 3 * nv + 3)
+        for i, (dt, Ri, pi, pj, dP, dV) in enumerate(rows):
+            r = 6 * i
+            A[r:r + 3, 3 * i:3 * i + 3] = np.eye(3) * dt
+            A[r:r + 3, gc] = np.eye(3) * 0.5 * dt * dt
+            if with_scale:
+                A[r:r + 3, -1] = -(pj - pi)
+                b[r:r + 3] = -(Ri @ dP)
+            else:
+                b[r:r + 3] = pj - pi - Ri @ dP
+            A[r + 3:r + 6, 3 * i:3 * i + 3] = -np.eye(3)
+            A[r + 3:r + 6, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
+            A[r + 3:r + 6, gc] = -np.eye(3) * dt
+            b[r + 3:r + 6] = Ri @ dV
+        return A, b
+
     def _align_gravity(self) -> None:
         """Least-squares velocities + gravity from tracked poses and per-interval IMU integrals."""
         m = len(self._align)
         if m < 3:
             return
-        nv = m + 1
-        rows, rhs = [], []
-        for i, (dt, Ri, pi, pj, dP, dV) in enumerate(self._align):
-            # p_j = p_i + v_i dt + 1/2 g dt^2 + R_i dP ;  v_j = v_i + g dt + R_i dV
-            Ap = np.zeros((3, 3 * nv + 3))
-            Ap[:, 3 * i:3 * i + 3] = np.eye(3) * dt
-            Ap[:, -3:] = np.eye(3) * 0.5 * dt * dt
-            rows.append(Ap)
-            rhs.append(pj - pi - Ri @ dP)
-            Av = np.zeros((3, 3 * nv + 3))
-            Av[:, 3 * i:3 * i + 3] = -np.eye(3)
-            Av[:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
-            Av[:, -3:] = -np.eye(3) * dt
-            rows.append(Av)
-            rhs.append(Ri @ dV)
-        x, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+        x, *_ = np.linalg.lstsq(*self._vi_system(self._align, with_scale=False), rcond=None)
         g = x[-3:]
         if np.linalg.norm(g) > 1e-3:
             self.gravity_w = g / np.linalg.norm(g) * self.cfg.gravity_magnitude
@@ -247,9 +260,7 @@ class ImuPrior:
             self._grav_done = True
 
     def _estimate_scale(self) -> None:
-        """Weighted linear LS over ``_scale_rows``: unknowns v_0..v_m (IMU frame origin, world),
-        g (3) and the map's metric scale s, from
-        s (p_j - p_i) = v_i dt + 1/2 g dt^2 + R_i dP  and  v_j = v_i + g dt + R_i dV.
+        """Weighted linear LS (:meth:`_vi_system` with the scale) over ``_scale_rows``.
         Positions are in map units, velocities and gravity metric. Posterior std of s from
         (A^T W A)^-1, inflated by the reduced chi^2 when the residuals exceed the assumed sigmas."""
         rows = self._scale_rows
@@ -259,23 +270,11 @@ class ImuPrior:
         if m < 5:
             return
         nv = m + 1
-        n_x = 3 * nv + 4
-        sp, sv = self.cfg.scale_position_sigma_m, self.cfg.scale_velocity_sigma_mps
-        A, b = [], []
-        for i, (dt, Ri, pi, pj, dP, dV) in enumerate(rows):
-            Ap = np.zeros((3, n_x))
-            Ap[:, 3 * i:3 * i + 3] = -np.eye(3) * dt
-            Ap[:, 3 * nv:3 * nv + 3] = -np.eye(3) * 0.5 * dt * dt
-            Ap[:, -1] = pj - pi
-            A.append(Ap / sp)
-            b.append(Ri @ dP / sp)
-            Av = np.zeros((3, n_x))
-            Av[:, 3 * i:3 * i + 3] = -np.eye(3)
-            Av[:, 3 * (i + 1):3 * (i + 1) + 3] = np.eye(3)
-            Av[:, 3 * nv:3 * nv + 3] = -np.eye(3) * dt
-            A.append(Av / sv)
-            b.append(Ri @ dV / sv)
-        A, b = np.vstack(A), np.concatenate(b)
+        A, b = self._vi_system(rows, with_scale=True)
+        w = np.tile(np.r_[np.full(3, 1.0 / self.cfg.scale_position_sigma_m),
+                          np.full(3, 1.0 / self.cfg.scale_velocity_sigma_mps)], m)
+        A, b = A * w[:, None], b * w
+        n_x = A.shape[1]
         if self.cfg.scale_fixed_gravity and self.gravity_w is not None:
             # gravity known (accel mean + the refinement): move its columns to the right-hand side
             gcols = slice(3 * nv, 3 * nv + 3)
@@ -315,7 +314,6 @@ class ImuPrior:
         hist = []
         for t, T in self._hist:
             Tc = T @ self.T_imu_cam
-            Tc = Tc.copy()
             Tc[:3, 3] *= s
             hist.append((t, Tc @ self.T_cam_imu))
         self._hist = hist

@@ -29,11 +29,11 @@ class CandidateConfig:
     """Only keep pairs that are each other's best match (stricter; off because a keyframe of
     one agent legitimately overlaps several of the other's)."""
     workers: int = 2
-    """Threads that extract features and render keyframe depth ahead of the verification loop
-    (OpenCV and the numba rasterizer release the GIL); 1 = all in the calling thread. Results
-    are identical either way: only the order of work changes."""
+    """Threads that extract features ahead of the verification loop (OpenCV releases the GIL);
+    1 = all in the calling thread. Results are identical either way: only the order of work
+    changes."""
     prefetch: int = 4
-    """Candidate pairs ahead of the one being verified whose features and depths are prepared."""
+    """Candidate pairs ahead of the one being verified whose features are prepared."""
     feature: str = "sift"
     """Local features for verification: "sift" or "orb" (OpenCV)."""
     max_features: int = 2000

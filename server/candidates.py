@@ -351,32 +351,23 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
     cache = {} if cache is None else cache
     proposals = list(encoding_candidates(sa.encodings, sb.encodings, cfg.top_k, cfg.min_similarity, cfg.mutual,
                                          cfg.per_keyframe, mask))
-    # Features and keyframe depths of the next ``prefetch`` proposals are prepared in worker
-    # threads while the calling thread verifies (cv2 and the numba rasterizer release the GIL):
-    # on two cores this roughly halves the candidate stage. Every result is what the serial
-    # code computes; futures are only consumed in proposal order.
+    # Features of the next ``prefetch`` proposals are extracted in worker threads while the
+    # calling thread verifies (OpenCV releases the GIL). Keyframe depth stays on demand in the
+    # calling thread, only for pairs that pass the epipolar check: a speculative render is
+    # wasted on a pair that fails, and numba's workqueue layer aborts on concurrent renders.
+    # Every result is what the serial code computes (features are consumed in proposal order).
     pool = None
     if cfg.workers > 1 and len(proposals) > 1:
         from concurrent.futures import ThreadPoolExecutor
 
         pool = ThreadPoolExecutor(max_workers=int(cfg.workers), thread_name_prefix="candidates")
-    pending: dict = {}
-    import threading
-
-    depth_lock = threading.Lock()
+    jobs: dict = {}  # feature cache key -> Future
 
     def fkey(s, k):
-        return ("f", s.agent, int(k), cfg.feature, cfg.max_features, cfg.min_width)
+        return (s.agent, int(k), cfg.feature, cfg.max_features, cfg.min_width)
 
     def _extract(s, k):
         return extract_features(s.images[k], cfg.feature, cfg.max_features, cfg.min_width)
-
-    def _depth(s, k):
-        # one render at a time: the numba kernels may run with their own thread pool, and its
-        # workqueue layer aborts the process on concurrent entry (a feature extraction still
-        # overlaps a render)
-        with depth_lock:
-            return s.keyframe_depth(k, cfg.min_depth_m, source=cfg.depth_source)
 
     def prefetch(n):
         if pool is None or n >= len(proposals):
@@ -384,24 +375,20 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
         i, j, _ = proposals[n]
         for s, k in ((sa, i), (sb, j)):
             key = fkey(s, k)
-            if key[1:] not in cache and key not in pending:
-                pending[key] = pool.submit(_extract, s, k)
-            dkey = ("d", id(s), int(k))
-            if cfg.depth_check and dkey not in pending:
-                pending[dkey] = pool.submit(_depth, s, k)
+            if key not in cache and key not in jobs:
+                jobs[key] = pool.submit(_extract, s, k)
 
     def feats(s, k):
         key = fkey(s, k)
-        if key[1:] not in cache:
-            f = pending.pop(key, None)
-            cache[key[1:]] = f.result() if f is not None else _extract(s, k)
-        return cache[key[1:]]
+        if key not in cache:
+            f = jobs.pop(key, None)
+            cache[key] = f.result() if f is not None else _extract(s, k)
+        return cache[key]
 
     def depth(s, k):
         if not cfg.depth_check:
             return None
-        f = pending.get(("d", id(s), int(k)))
-        return f.result() if f is not None else _depth(s, k)
+        return s.keyframe_depth(k, cfg.min_depth_m, source=cfg.depth_source)
 
     def lift(s, k, uv, d):
         T = s.T_submap_cam[k]
@@ -422,7 +409,7 @@ def find_candidates(sa, sb, config: CandidateConfig = CandidateConfig(), cache: 
                 break
     finally:
         if pool is not None:
-            for f in pending.values():
+            for f in jobs.values():
                 f.cancel()
             pool.shutdown(wait=True)
     out.sort(key=lambda c: -c.score)

@@ -44,7 +44,7 @@ def test_forced_similar_encodings_are_rejected_geometrically():
 
 
 def test_prefetch_threads_give_the_serial_result():
-    """workers > 1 only prepares features and depths ahead: same pairs, same numbers, same order,
+    """workers > 1 only extracts features ahead: same pairs, same numbers, same order,
     including an early stop at max_verified (the prefetched extra work is discarded)."""
     a, b = make_submap("A", 0), make_submap("B", 1)
     for mv in (0, 2):
