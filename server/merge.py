@@ -27,7 +27,7 @@ from cgsim.geometry import se3_inverse, so3_log
 from .align_config import AlignConfig, MergeConfig
 from .candidates import CandidatePair, find_candidates, rigid_ransac
 from .procrustes import two_stage_procrustes
-from .refine import direct_alignment, reprojection_inliers, refine_pose_alignment, refine_render_alignment
+from .refine import depth_scale_sensitivity, direct_alignment, reprojection_inliers, refine_pose_alignment, refine_render_alignment
 from .submap import Submap
 from .view_alignment import ViewAligner, make_view_aligner
 
@@ -86,18 +86,37 @@ def consensus_score(T: np.ndarray, pool) -> float:
     return float(np.clip(1.0 - r ** 2, 0.0, None).sum())
 
 
-def _direct_pool(s1: Submap, s2: Submap, candidates: list[CandidatePair], cfg: AlignConfig) -> list[CandidatePair]:
-    """The verified pairs pooled by the direct estimate: the best ``direct_pairs``, restricted
-    to those within ``direct_window_s`` of the best pair on both sides (0 = no restriction). A
-    drifting agent's submap is only locally rigid: pooling pairs from places seconds apart
-    gives a compromise that is right nowhere; the pose graph takes the other places."""
-    pool = candidates[: max(1, cfg.direct_pairs)]
-    if cfg.direct_window_s > 0 and pool:
-        c0 = pool[0]
+def _direct_pool(s1: Submap, s2: Submap, candidates: list[CandidatePair], cfg: AlignConfig,
+                 anchor: int = 0) -> list[CandidatePair]:
+    """The verified pairs pooled by the direct estimate around ``candidates[anchor]`` (first):
+    of the best ``direct_pairs`` (more when the anchor ranks lower), those within
+    ``direct_window_s`` of the anchor on both sides (0 = no restriction). A drifting agent's
+    submap is only locally rigid: pooling pairs from places seconds apart gives a compromise
+    that is right nowhere; the pose graph takes the other places."""
+    c0 = candidates[anchor]
+    ranked = candidates[: max(1, cfg.direct_pairs, anchor + 1)]
+    pool = [c0] + [c for c in ranked if c is not c0]
+    if cfg.direct_window_s > 0:
         ta, tb = s1.timestamps, s2.timestamps
         pool = [c for c in pool if abs(ta[c.i] - ta[c0.i]) <= cfg.direct_window_s
                 and abs(tb[c.j] - tb[c0.j]) <= cfg.direct_window_s]
     return pool
+
+
+def _direct_places(s1: Submap, s2: Submap, candidates: list[CandidatePair], cfg: AlignConfig):
+    """Anchors for the direct estimate, best first, each outside the pools of the earlier ones
+    (a different place of the overlap), at most ``max_pairs_tried``: yields (anchor, pool)."""
+    used: set[int] = set()
+    tried = 0
+    for k, c in enumerate(candidates):
+        if tried >= max(1, cfg.max_pairs_tried):
+            return
+        if id(c) in used:
+            continue
+        pool = _direct_pool(s1, s2, candidates, cfg, k)
+        used.update(id(p) for p in pool)
+        tried += 1
+        yield k, pool
 
 
 @dataclass
@@ -134,6 +153,9 @@ class PairResult:
     """Error against the ground truth *at the matched keyframe pair* (gt_relative_local); the
     translation part is the position error of s2's matched camera mapped into s1."""
     rot_err_local_deg: float = float("nan")
+    depth_sensitivity_m: float = float("nan")
+    """How far the direct estimate moves under the assumed depth disagreement between the two
+    submaps (refine.depth_scale_sensitivity; NaN when the direct estimate did not run)."""
 
     def to_dict(self) -> dict:
         d = {"a": self.a, "b": self.b, "merged": self.merged, "reason": self.reason,
@@ -142,6 +164,7 @@ class PairResult:
              "candidate": None if self.candidate is None else self.candidate.to_dict(),
              "n_candidates": self.n_candidates, "t_a": self.t_a, "t_b": self.t_b,
              "trans_err_local_m": self.trans_err_local_m, "rot_err_local_deg": self.rot_err_local_deg,
+             "depth_sensitivity_m": self.depth_sensitivity_m,
              "stages": [asdict(s) for s in self.stages]}
         return _jsonable(d)
 
@@ -196,15 +219,41 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
     use_depth = cfg.use_depth
     dsrc, dmin = cfg.candidates.depth_source, cfg.candidates.min_depth_m
     T = T_view = T_direct = dr = None
+    direct_pool, direct_anchor = candidates[:1], 0
     view_cand = None
     # 1) Direct metric estimate from the verified pairs alone (two-way reprojection, refine.py).
     if cfg.init in ("auto", "direct"):
         t0 = time.perf_counter()
-        dr = direct_alignment(s1, s2, _direct_pool(s1, s2, candidates, cfg), cfg.direct_px)
-        if dr is not None and dr.n_inliers >= cfg.direct_min_inliers:
+        # Each place of the overlap in turn (best verified pair first) until one determines
+        # the translation: far surfaces seen from metres apart do not (depth_scale_sensitivity).
+        best, tried, first = None, [], None
+        for anchor, pool in _direct_places(s1, s2, candidates, cfg):
+            d = direct_alignment(s1, s2, pool, cfg.direct_px)
+            first = d if not tried else first
+            if d is None or d.n_inliers < cfg.direct_min_inliers:
+                tried.append({"anchor": [pool[0].i, pool[0].j], "n_inliers": 0 if d is None else d.n_inliers})
+                continue
+            sn = depth_scale_sensitivity(s1, s2, pool, d.T_S1_S2, cfg.depth_disagreement, cfg.direct_px,
+                                         at=s2.T_submap_cam[pool[0].j][:3, 3])
+            tried.append({"anchor": [pool[0].i, pool[0].j], "n_inliers": d.n_inliers, "depth_sensitivity_m": sn})
+            if best is None or sn < best[3]:
+                best = (d, pool, anchor, sn)
+            if sn <= cfg.max_depth_sensitivity_m:
+                break
+        sens, dr = float("nan"), first  # a failed first estimate still feeds the render guard
+        if best is not None:
+            dr, direct_pool, direct_anchor, sens = best
             T_direct = dr.T_S1_S2
-        stage("direct", t0, T_direct, **({"n_inliers": 0} if dr is None else {
-            "n_inliers": dr.n_inliers, "n_obs": dr.n_obs, "rms_px": dr.rms_px, "seed": dr.seed}))
+        stage("direct", t0, T_direct, **({"n_inliers": 0, "places": tried} if dr is None else {
+            "n_inliers": dr.n_inliers, "n_obs": dr.n_obs, "rms_px": dr.rms_px, "seed": dr.seed,
+            "depth_sensitivity_m": sens, "places": tried}))
+        res.depth_sensitivity_m = sens
+        if T_direct is not None and sens > cfg.max_depth_sensitivity_m:
+            res.reason = (f"not merged: the overlap does not determine the translation (it moves "
+                          f"{sens:.2f} m under a {cfg.depth_disagreement:.0%} depth disagreement, limit "
+                          f"{cfg.max_depth_sensitivity_m:.2f} m): the shared surfaces are far from both cameras")
+            res.seconds = time.perf_counter() - t_start
+            return res
     # 2) The paper's path: view aligner + two-stage Procrustes + pose refinement ("view", or
     #    "auto" when the direct estimate failed).
     run_view = cfg.init == "view" or (cfg.init == "auto" and T_direct is None)
@@ -259,7 +308,7 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
                       "not merged: too few reprojection inliers for the direct estimate")
         res.seconds = time.perf_counter() - t_start
         return res
-    res.candidate = view_cand if (T_direct is None and view_cand is not None) else candidates[0]
+    res.candidate = view_cand if (T_direct is None and view_cand is not None) else candidates[direct_anchor]
     res.t_a, res.t_b = float(s1.timestamps[res.candidate.i]), float(s2.timestamps[res.candidate.j])
 
     if cfg.render_refine:
@@ -274,7 +323,7 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
         if dr is not None and cfg.render_guard:
             # Keep the correction only if the (metric, outlier-free) pooled reprojection
             # evidence does not get worse: render losses are fooled by depth-biased maps.
-            n0, n1 = dr_inliers(s1, s2, _direct_pool(s1, s2, candidates, cfg), T, rr.T_S1_S2)
+            n0, n1 = dr_inliers(s1, s2, direct_pool, T, rr.T_S1_S2)
             info = {"reproj_inliers_before": n0, "reproj_inliers_after": n1, "kept": n1 >= n0}
         if info.get("kept", True):
             T = rr.T_S1_S2

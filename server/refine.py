@@ -192,6 +192,9 @@ class DirectResult:
     n_obs: int
     rms_px: float
     seed: str
+    depth_sensitivity_m: float = float("nan")
+    """How far the estimate moves when the two submaps' lifted depths disagree by the given
+    relative amount (:func:`depth_scale_sensitivity`); NaN when not measured."""
 
 
 def _project(X: np.ndarray, T_cam_frame: np.ndarray, intr) -> tuple[np.ndarray, np.ndarray]:
@@ -210,20 +213,32 @@ class _Obs:
     """
 
     def __init__(self, s1, s2, cands):
-        X1, uvb, Tcb, X2, uva, Tca = [], [], [], [], [], []
+        X1, uvb, Tcb, X2, uva, Tca, C1, C2 = [], [], [], [], [], [], [], []
         for c in cands:
             if c.uv_a is None:
                 continue
             ok = np.isfinite(c.X_a).all(1)
             X1.append(c.X_a[ok]); uvb.append(c.uv_b[ok])
             Tcb.append(np.repeat(se3_inverse(s2.T_submap_cam[c.j])[None], ok.sum(), 0))
+            C1.append(np.repeat(s1.T_submap_cam[c.i][None, :3, 3], ok.sum(), 0))  # X_a lifted from camera i
             ok = np.isfinite(c.X_b).all(1)
             X2.append(c.X_b[ok]); uva.append(c.uv_a[ok])
             Tca.append(np.repeat(se3_inverse(s1.T_submap_cam[c.i])[None], ok.sum(), 0))
+            C2.append(np.repeat(s2.T_submap_cam[c.j][None, :3, 3], ok.sum(), 0))
         cat = lambda L, d: np.concatenate(L) if L else np.zeros((0,) + d)
         self.X1, self.uvb, self.Tcb = cat(X1, (3,)), cat(uvb, (2,)), cat(Tcb, (4, 4))
         self.X2, self.uva, self.Tca = cat(X2, (3,)), cat(uva, (2,)), cat(Tca, (4, 4))
+        self.C1, self.C2 = cat(C1, (3,)), cat(C2, (3,))
         self.i1, self.i2 = s1.intrinsics, s2.intrinsics
+
+    def with_depth_scales(self, k1: float, k2: float) -> "_Obs":
+        """A copy whose lifted points lie ``k1`` / ``k2`` times as far from the cameras they
+        were lifted from (submap 1's / submap 2's): a depth-scale error of either side."""
+        o = object.__new__(_Obs)
+        o.__dict__.update(self.__dict__)
+        o.X1 = self.C1 + k1 * (self.X1 - self.C1)
+        o.X2 = self.C2 + k2 * (self.X2 - self.C2)
+        return o
 
     def __len__(self):
         return len(self.X1) + len(self.X2)
@@ -310,3 +325,34 @@ def direct_alignment(s1, s2, cands, px: float = 2.0, hypotheses: list[tuple[str,
         inl = r < 3.0
     rms = float(np.sqrt((r[inl] ** 2).mean())) if inl.any() else float("nan")
     return DirectResult(T, int(inl.sum()), len(r), rms, name)
+
+
+def depth_scale_sensitivity(s1, s2, cands, T: np.ndarray, rel: float = 0.05, px: float = 2.0,
+                            at: np.ndarray | None = None, max_nfev: int = 30) -> float:
+    """Metres the direct estimate ``T`` (T_S1_S2) moves when the two submaps' depths disagree by
+    ``rel``: the pooled reprojection problem is re-solved from ``T`` with submap 1's lifted
+    points pushed ``1 + rel`` times as far from their cameras and submap 2's ``1 - rel`` times,
+    and the other way round; the larger displacement of the point ``at`` (submap-2 frame; its
+    origin when None) is returned.
+
+    Why: bearings fix the rotation, but the translation comes from the lifted depths. A
+    monocular metric-depth model is off by a few per cent per frame (``SimulatedDepthParams``:
+    5 % scale), and two agents' estimates of one surface disagree by that much. Where the
+    shared surfaces are near, that moves the estimate by centimetres; where the only overlap is
+    a far wall seen from metres apart (the hall missions with one agent on a straight line) it
+    moves it by metres, while the reprojection residuals stay at a pixel. The estimate is then
+    undetermined, and a merge on it would be wrong by as much (docs/alignment.md)."""
+    from scipy.optimize import least_squares
+
+    obs = _Obs(s1, s2, cands)
+    if len(obs) < 6:
+        return float("inf")
+    p = np.zeros(3) if at is None else np.asarray(at, dtype=np.float64)
+    worst = 0.0
+    for k1, k2 in ((1.0 + rel, 1.0 - rel), (1.0 - rel, 1.0 + rel)):
+        o = obs.with_depth_scales(k1, k2)
+        sol = least_squares(lambda xi: o.residuals(T @ se3_exp(xi)).ravel(), np.zeros(6), loss="cauchy",
+                            f_scale=px, max_nfev=max_nfev, x_scale=0.01)
+        Tk = T @ se3_exp(sol.x)
+        worst = max(worst, float(np.linalg.norm((Tk[:3, :3] @ p + Tk[:3, 3]) - (T[:3, :3] @ p + T[:3, 3]))))
+    return worst

@@ -79,6 +79,23 @@ def test_chain_with_pending_retry_and_outputs(subs, tmp_path):
     assert [p["merged"] for p in pairs] == [False, True, True]
 
 
+def test_default_direct_alignment_reports_a_small_depth_sensitivity(subs):
+    r = align_submaps(subs["A"], subs["B"])
+    assert r.merged and r.depth_sensitivity_m < 0.1, r.depth_sensitivity_m
+    assert r.to_dict()["depth_sensitivity_m"] == pytest.approx(r.depth_sensitivity_m)
+    assert r.stages[1].info["depth_sensitivity_m"] == pytest.approx(r.depth_sensitivity_m)
+
+
+def test_an_undetermined_translation_is_not_merged(subs):
+    cfg = dataclasses.replace(AlignConfig(), max_depth_sensitivity_m=0.0)
+    r = align_submaps(subs["A"], subs["B"], cfg)
+    assert not r.merged and "does not determine the translation" in r.reason, r.reason
+    gm = GlobalMap(cfg)
+    gm.add(subs["A"])
+    gm.add(subs["B"])
+    assert gm.pending == ["B"] and "does not determine" in gm.pending_reason["B"]
+
+
 def test_no_candidate_is_reported_not_merged(subs):
     gm = GlobalMap()
     gm.add(subs["A"])
