@@ -71,7 +71,7 @@ def test_unknown_mission_name_lists_the_shipped_ones():
 def test_shipped_missions_load_by_name():
     names = list_missions()
     for n in ("office-desk", "hall-square+fast-straight", "hall-square+ego-centric", "hall-three-agents",
-              "apartment-two-agents", "apartment-four-agents", "tiny"):
+              "hall-two-squares", "apartment-two-agents", "apartment-four-agents", "tiny"):
         assert n in names
         spec = load_mission(n)
         assert spec.name == n and spec.agents
