@@ -26,6 +26,9 @@ weight 0.25, radius 1), ``contextual`` (cosine blended with the correlation of t
 similarity profiles against all keyframes, weight 0.5), ``contextual+sequence``; each also
 ``_causal`` (only what an agent has received when the later keyframe of the pair arrives).
 Keyframe timestamps are the keyframe index times ``--kf-dt`` within each agent.
+
+``--verify`` adds the server's geometric verification as a second stage
+(``results["160x120"]["verification"]``, :func:`verification_scores`).
 """
 
 from __future__ import annotations
@@ -127,6 +130,60 @@ def pair_metrics(M, pairs, cov, agent, C):
     }
 
 
+def verification_scores(small, depth, pairs, cov, enc, seed: int) -> dict:
+    """Place recognition as the server does it: the encoding's cosine, then the geometric
+    verification of server/candidates.py (SIFT, essential-matrix RANSAC, 3D-3D consensus on the
+    *simulated* metric depth at 160x120, what agents have). Scorings of every cross-agent pair:
+    ``verified_then_cosine`` (verified pairs first, by cosine, then the rest by cosine),
+    ``inliers_plus_cosine`` (epipolar inliers + 50 x cosine, a soft combination) and
+    ``verified_then_overlap`` (verified pairs by the covisibility that their estimated relative
+    pose and the estimated depths predict, then the rest by cosine)."""
+    import cv2
+
+    from cgsim.models.depth import get_depth_model
+    from cgsim.types import CameraIntrinsics
+    from server.align_config import CandidateConfig
+    from server.candidates import extract_features, verify_pair
+
+    t0 = time.perf_counter()
+    n = len(small)
+    h, w = small.shape[1:3]
+    intr = CameraIntrinsics.from_fov(w, h, 60.0)
+    dm = get_depth_model("simulated", seed=seed)
+    dgt = [cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in depth]
+    dest = [dm.estimate(small[i], intr.K, gt_depth=dgt[i]).depth for i in range(n)]
+    Z = np.stack([encoding_from_bytes(encoding_to_bytes(enc.encode(im)), enc.dim) for im in small])
+    S = similarity_matrix(Z, Z)
+    cfg = CandidateConfig()
+    F = [extract_features(im, cfg.feature, cfg.max_features, cfg.min_width) for im in small]
+    ok, n_in, est = np.zeros(len(pairs), bool), np.zeros(len(pairs)), np.full(len(pairs), -1.0)
+    for k, (i, j) in enumerate(pairs):
+        v = verify_pair(small[i], small[j], intr, intr, dest[i], dest[j], cfg, feats=(F[i], F[j]))
+        ok[k], n_in[k] = v.ok, v.n_inliers
+        if v.ok and v.T_ca_cb is not None:
+            est[k] = covisibility_symmetric(np.eye(4), dest[i], v.T_ca_cb, dest[j], intr.K, stride=4)
+    s = S[pairs[:, 0], pairs[:, 1]].astype(np.float64)
+    pos = cov >= COVISIBLE
+    amb = (cov > AMBIGUOUS[0]) & (cov < AMBIGUOUS[1])
+    out = {"verified_pairs": int(ok.sum()), "verified_covisible_pairs": int(np.sum(ok & pos)),
+           "recall_of_verification": float(np.sum(ok & pos) / max(int(pos.sum()), 1)),
+           "precision_of_verification": float(np.sum(ok & pos) / max(int(ok.sum()), 1)), "seconds": 0.0}
+    for name, sc in (("verified_then_cosine", np.where(ok, 2.0 + s, s)),
+                     ("inliers_plus_cosine", n_in + 50.0 * s),
+                     ("verified_then_overlap", np.where(ok, 2.0 + est, s))):
+        p06, _ = precision_at_recall(sc, pos, 0.6)
+        p06c, _ = precision_at_recall(sc[~amb], pos[~amb], 0.6)
+        out[name] = {"precision_at_recall_0.6": p06, "precision_at_recall_0.6_without_ambiguous": p06c}
+    out["seconds"] = time.perf_counter() - t0
+    print(f"verification: {out['verified_pairs']} pairs verified, {out['verified_covisible_pairs']} covisible "
+          f"(recall {out['recall_of_verification']:.3f}, precision {out['precision_of_verification']:.3f}), "
+          f"{out['seconds']:.0f} s")
+    for name in ("verified_then_cosine", "inliers_plus_cosine", "verified_then_overlap"):
+        print(f"  {name:24} P@R0.6 {out[name]['precision_at_recall_0.6']:.3f}  "
+              f"P* {out[name]['precision_at_recall_0.6_without_ambiguous']:.3f}")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--encoder", default="vlad")
@@ -141,6 +198,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seq-slack", type=int, default=SEQUENCE["slack"], help="'sequence' scoring: speed slack (keyframes)")
     ap.add_argument("--seq-weight", type=float, default=SEQUENCE["weight"], help="'sequence' scoring: neighbour weight")
     ap.add_argument("--context-weight", type=float, default=CONTEXT_WEIGHT, help="'contextual' scoring weight")
+    ap.add_argument("--verify", action="store_true",
+                    help="also score every pair with the server's geometric verification (~3 min)")
     a = ap.parse_args(argv)
 
     import cv2
@@ -216,6 +275,8 @@ def main(argv=None) -> int:
                 kf_t[agent == g] = np.arange(int(np.sum(agent == g))) * a.kf_dt
             results[res_name]["scoring"] = {k: pair_metrics(M, pairs, cov, agent, C)
                                             for k, M in scorings(Zw, agent, kf_t, seq, a.context_weight).items()}
+    if a.verify:
+        results["160x120"]["verification"] = verification_scores(small, depth, pairs, cov, enc, a.seed)
     from cgsim.comms.messages import KeyframeEncoding
 
     wire = {q: len(KeyframeEncoding(0, 0, 0.0, Z[0], q).encode()) for q in ("float16", "int8")}
