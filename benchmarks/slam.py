@@ -118,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--priors", default="imu,constant_velocity")
     ap.add_argument("--depths", default="simulated,oracle")
     ap.add_argument("--config", default=None, help="SlamConfig YAML applied to every run")
+    ap.add_argument("--depth-seed", type=int, default=None,
+                    help="seed of the simulated depth model's errors (depth.seed; default: the config's, 0)")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--record", action="store_true", help="also write recording.rrd")
     ap.add_argument("--json", default=None, help="write all rows (full metrics) here")
@@ -131,6 +133,8 @@ def main(argv=None) -> int:
         import yaml
 
         cfg = yaml.safe_load(Path(args.config).read_text()) or {}
+    if args.depth_seed is not None:
+        cfg = {**cfg, "depth": {**(cfg.get("depth") or {}), "seed": args.depth_seed}}
     rows = []
     for case in args.cases.split(","):
         ds = build_dataset(case, cache)
@@ -139,7 +143,8 @@ def main(argv=None) -> int:
                 t0, load0 = time.time(), _load()
                 m = run_case(ds, out_root / f"{case}_{prior}_{depth}", prior, depth, cfg, args.record,
                              args.max_frames)
-                row = dict(case=case, prior=prior, depth=depth, load_before=load0, load_after=_load(),
+                row = dict(case=case, prior=prior, depth=depth, depth_seed=(cfg.get("depth") or {}).get("seed", 0),
+                           load_before=load0, load_after=_load(),
                            wall_s=time.time() - t0, metrics=m)
                 rows.append(row)
                 print(f"{case:12s} {prior:17s} {depth:9s} ATE {100 * m['ate_rmse_m']:6.2f} cm  "
