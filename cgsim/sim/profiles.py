@@ -76,6 +76,10 @@ _PROFILES: dict[str, _Profile] = {
 }
 
 
+#: Profiles walked on a straight line (``start`` may carry a heading for them).
+STRAIGHT_PROFILES = ("fast-straight", "slow-straight", "ego-centric")
+
+
 def list_profiles() -> list[str]:
     """Names accepted by :func:`make_trajectory`."""
     return list(_PROFILES)
@@ -468,7 +472,32 @@ def _square_route(clear: _Clearance, start, duration: float, prof: _Profile) -> 
     return _route_loop(corners, start, prof.speed * duration * 1.3 + 10)
 
 
+def _ray_route(clear: _Clearance, start, duration: float, prof: _Profile, name: str) -> np.ndarray:
+    """Straight walk from (x, y) along yaw (rad, world x towards y) to the far end of the free
+    space, then back and forth on that segment."""
+    p0, yaw = np.asarray(start[:2], dtype=float), float(start[2])
+    d = np.array([np.cos(yaw), np.sin(yaw)])
+    xmin, xmax, ymin, ymax = clear.navmap.extent
+    reach = np.arange(0.0, np.hypot(xmax - xmin, ymax - ymin) + 0.1, 0.05)
+    for c in (0.4, 0.25, 0.15):
+        if clear.at(p0[None])[0] < c:
+            continue
+        ok = clear.at(p0[None] + reach[:, None] * d[None]) >= c
+        n_free = int(np.argmin(ok)) if not ok.all() else len(ok)
+        length = reach[max(n_free - 1, 0)]
+        if length >= 2.0:
+            break
+    else:
+        raise ValueError(f"profile {name!r}: no free straight line of at least 2 m from {tuple(np.round(p0, 2))} "
+                         f"along yaw {np.degrees(yaw):.1f} deg")
+    a, b = p0, p0 + length * d
+    reps = int(np.ceil(prof.speed * duration / length)) + 2
+    return np.vstack([a] + [(b, a)[q % 2] for q in range(reps)])
+
+
 def _line_route(clear: _Clearance, start, duration: float, prof: _Profile, name: str) -> np.ndarray:
+    if start is not None and np.ndim(start) == 1 and len(start) == 3:
+        return _ray_route(clear, start, duration, prof, name)
     for c in (0.4, 0.25, 0.15):
         line = _longest_line(clear, c)
         if line is not None and np.linalg.norm(line[1] - line[0]) >= 2.0:
@@ -588,7 +617,10 @@ def make_trajectory(profile: str, navmap: NavMap, duration: float, rng: np.rando
     free choices (desk-sweep centre angle in open space). start: None (default start),
     a phase in [0, 1) along the route (square: fraction of the perimeter; straight
     profiles: 0..0.5 along a->b then back; room-tour: which room to start in; desk-sweep:
-    phase of the sweep), or an (x, y) point to start near. shake: None means the default
+    phase of the sweep), or an (x, y) point to start near; the straight profiles
+    (fast-straight, slow-straight, ego-centric) also take (x, y, yaw_rad): start exactly there
+    and walk along yaw to the end of the free space and back, instead of on the NavMap's
+    longest line. shake: None means the default
     :class:`HandShake` (a person holding a phone); ``HandShake.off()`` for none.
     Raises ValueError for an unknown profile or when it cannot fit in the NavMap.
     """

@@ -20,7 +20,8 @@ class AgentSpec:
     profile: a motion profile name (``cgsim.sim.profiles.list_profiles()``), or None when
     ``trajectory_file`` (a TUM file of T_world_cam) is replayed instead. A replayed file is
     re-anchored so that its first pose stands at the agent's start in the scene.
-    start_xy / start_yaw_deg: optional start on the floor; None lets the planner choose.
+    start_xy / start_yaw_deg: optional start on the floor; None lets the planner choose. A
+    straight profile given a yaw walks along it from start_xy (else on the longest free line).
     """
 
     name: str
@@ -156,8 +157,10 @@ class World:
             if a.trajectory_file is not None:
                 trajs[i] = self._replay(a, rng, duration, base)
             else:
-                trajs[i] = prof.make_trajectory(a.profile, self.navmap, duration, rng,
-                                                start=tuple(a.start_xy), shake=base)
+                start = tuple(a.start_xy)
+                if a.start_yaw_deg is not None and a.profile in prof.STRAIGHT_PROFILES:
+                    start = start + (float(np.deg2rad(a.start_yaw_deg)),)  # walk along it
+                trajs[i] = prof.make_trajectory(a.profile, self.navmap, duration, rng, start=start, shake=base)
         return trajs
 
     def _replay(self, spec: AgentSpec, rng: np.random.Generator, duration: float, shake):

@@ -291,6 +291,23 @@ def test_plan_agents_routes_overlap_at_different_times():
     assert np.median(np.linalg.norm(P[1] - P[0], axis=1)) > 1.0
 
 
+def test_straight_profile_with_a_heading_walks_along_it_to_the_wall_and_back():
+    # hall(): a 20 x 30 m box, free space from 0.2 m; start at (2, 1) heading +x (yaw 0)
+    tr = make_trajectory("fast-straight", hall(), 30.0, np.random.default_rng(0), start=(2.0, 1.0, 0.0),
+                         shake=HandShake.off())
+    ts = np.arange(0.0, 30.0, 0.05)
+    p = tr.position(ts)[:, :2]
+    assert np.allclose(p[0], (2.0, 1.0), atol=0.15)
+    assert np.abs(p[:, 1] - 1.0).max() < 0.05          # stays on the line y = 1
+    assert 18.0 < p[:, 0].max() < 19.7                 # reaches the far wall (clearance 0.4 m + margin)
+    back = np.argmax(p[:, 0])
+    assert p[back:, 0].min() < 5.0                     # and walks back
+    fwd = tr.pose(np.array([1.0]))[0][:3, 2]           # camera looks along the walk at first
+    assert fwd[0] > 0.9
+    with pytest.raises(ValueError, match="straight line of at least 2 m from"):
+        make_trajectory("fast-straight", hall(), 5.0, np.random.default_rng(0), start=(19.5, 1.0, 0.0))
+
+
 def test_mixed_agents_in_two_rooms():
     trajs = plan_agents(["room-tour", "square", "room-tour"], two_rooms(), 20.0, np.random.default_rng(0))
     nav = two_rooms()
