@@ -141,9 +141,10 @@ def main(argv=None) -> int:
         for prior in args.priors.split(","):
             for depth in args.depths.split(","):
                 t0, load0 = time.time(), _load()
-                m = run_case(ds, out_root / f"{case}_{prior}_{depth}", prior, depth, cfg, args.record,
-                             args.max_frames)
-                row = dict(case=case, prior=prior, depth=depth, depth_seed=(cfg.get("depth") or {}).get("seed", 0),
+                tag = f"{case}_{prior}_{depth}" + (f"_seed{args.depth_seed}" if args.depth_seed is not None else "")
+                m = run_case(ds, out_root / tag, prior, depth, cfg, args.record, args.max_frames)
+                seed = (cfg.get("depth") or {}).get("seed", 0) if depth == "simulated" else None
+                row = dict(case=case, prior=prior, depth=depth, depth_seed=seed,
                            load_before=load0, load_after=_load(),
                            wall_s=time.time() - t0, metrics=m)
                 rows.append(row)

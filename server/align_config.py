@@ -141,15 +141,16 @@ class AlignConfig:
     direct_px: float = 2.0
     """Scale (px) of the Cauchy loss of the direct estimate's reprojection refinement."""
     depth_disagreement: float = 0.05
-    """Relative depth disagreement between the two submaps assumed by the sensitivity check
-    (refine.depth_scale_sensitivity): the simulated depth model's per-frame scale error (5 %)."""
+    """Relative depth error of opposite sign given to the two submaps by the sensitivity check
+    (refine.depth_scale_sensitivity: one side x (1 + it), the other x (1 - it), so they disagree
+    by about twice it): the simulated depth model's per-frame scale error (5 %)."""
     max_depth_sensitivity_m: float = 0.5
     """Do not merge when the direct estimate moves more than this (m, at the matched camera)
     under that disagreement: the overlap does not determine the translation (far surfaces seen
     from metres apart); the submap stays pending and is retried when others arrive. inf =
-    measure and report only. Measured (docs/alignment.md): 0.4 mm - 4.5 cm on every apartment,
-    demo and two-square hall pair (local errors 0.5-3.7 cm); 3.0 and 3.7 m on the two hall
-    pairs whose overlap was a far wall from 7 m apart (local errors 2.2 and 3.0 m)."""
+    measure and report only. Measured (docs/alignment.md): 0.4 mm - 5.1 cm on every apartment,
+    demo and hall pair with near overlap (local errors 0.5-6.4 cm); 1.1-3.7 m on the hall pairs
+    whose overlap was a far wall from 7-10 m apart (local errors 2.2 and 3.0 m where merged)."""
     n_neighbors: int = 3
     """Keyframes before and after the matched keyframe fed to the aligner, per submap."""
     use_depth: bool = True

@@ -100,16 +100,18 @@ def _direct_pool(s1: Submap, s2: Submap, candidates: list[CandidatePair], cfg: A
         ta, tb = s1.timestamps, s2.timestamps
         pool = [c for c in pool if abs(ta[c.i] - ta[c0.i]) <= cfg.direct_window_s
                 and abs(tb[c.j] - tb[c0.j]) <= cfg.direct_window_s]
-    return pool
+    return pool[: max(1, cfg.direct_pairs)]
 
 
 def _direct_places(s1: Submap, s2: Submap, candidates: list[CandidatePair], cfg: AlignConfig):
     """Anchors for the direct estimate, best first, each outside the pools of the earlier ones
-    (a different place of the overlap), at most ``max_pairs_tried``: yields (anchor, pool)."""
+    (a different place of the overlap), at most ``max_pairs_tried``: yields (anchor, pool).
+    Without a window (``direct_window_s`` 0) every pool is the same best pairs: one place."""
     used: set[int] = set()
     tried = 0
+    n_places = max(1, cfg.max_pairs_tried) if cfg.direct_window_s > 0 else 1
     for k, c in enumerate(candidates):
-        if tried >= max(1, cfg.max_pairs_tried):
+        if tried >= n_places:
             return
         if id(c) in used:
             continue
@@ -155,7 +157,8 @@ class PairResult:
     rot_err_local_deg: float = float("nan")
     depth_sensitivity_m: float = float("nan")
     """How far the direct estimate moves under the assumed depth disagreement between the two
-    submaps (refine.depth_scale_sensitivity; NaN when the direct estimate did not run)."""
+    submaps (refine.depth_scale_sensitivity; the smallest over the places tried; NaN when no
+    direct estimate was accepted)."""
 
     def to_dict(self) -> dict:
         d = {"a": self.a, "b": self.b, "merged": self.merged, "reason": self.reason,
@@ -224,15 +227,18 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
     # 1) Direct metric estimate from the verified pairs alone (two-way reprojection, refine.py).
     if cfg.init in ("auto", "direct"):
         t0 = time.perf_counter()
-        # Each place of the overlap in turn (best verified pair first) until one determines
-        # the translation: far surfaces seen from metres apart do not (depth_scale_sensitivity).
-        best, tried, first = None, [], None
+        # The best verified pair's place first; another place of the overlap only when that
+        # estimate is accepted but does not determine the translation (far surfaces seen from
+        # metres apart: depth_scale_sensitivity). A failed estimate goes to the view path, as before.
+        best, tried = None, []
         for anchor, pool in _direct_places(s1, s2, candidates, cfg):
             d = direct_alignment(s1, s2, pool, cfg.direct_px)
-            first = d if not tried else first
             if d is None or d.n_inliers < cfg.direct_min_inliers:
-                tried.append({"anchor": [pool[0].i, pool[0].j], "n_inliers": 0 if d is None else d.n_inliers})
-                continue
+                tried.append({"anchor": [pool[0].i, pool[0].j], "n_inliers": 0 if d is None else d.n_inliers,
+                              "depth_sensitivity_m": float("nan")})
+                if best is None:  # the first place failed: keep it for the render guard
+                    dr, direct_pool = d, pool
+                break
             sn = depth_scale_sensitivity(s1, s2, pool, d.T_S1_S2, cfg.depth_disagreement, cfg.direct_px,
                                          at=s2.T_submap_cam[pool[0].j][:3, 3])
             tried.append({"anchor": [pool[0].i, pool[0].j], "n_inliers": d.n_inliers, "depth_sensitivity_m": sn})
@@ -240,7 +246,7 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
                 best = (d, pool, anchor, sn)
             if sn <= cfg.max_depth_sensitivity_m:
                 break
-        sens, dr = float("nan"), first  # a failed first estimate still feeds the render guard
+        sens = float("nan")
         if best is not None:
             dr, direct_pool, direct_anchor, sens = best
             T_direct = dr.T_S1_S2
@@ -250,8 +256,8 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
         res.depth_sensitivity_m = sens
         if T_direct is not None and sens > cfg.max_depth_sensitivity_m:
             res.reason = (f"not merged: the overlap does not determine the translation (it moves "
-                          f"{sens:.2f} m under a {cfg.depth_disagreement:.0%} depth disagreement, limit "
-                          f"{cfg.max_depth_sensitivity_m:.2f} m): the shared surfaces are far from both cameras")
+                          f"{sens:.2f} m when the two submaps' depths are scaled by +-{cfg.depth_disagreement:.0%}, "
+                          f"limit {cfg.max_depth_sensitivity_m:.2f} m; far surfaces seen from cameras far apart?)")
             res.seconds = time.perf_counter() - t_start
             return res
     # 2) The paper's path: view aligner + two-stage Procrustes + pose refinement ("view", or

@@ -192,9 +192,6 @@ class DirectResult:
     n_obs: int
     rms_px: float
     seed: str
-    depth_sensitivity_m: float = float("nan")
-    """How far the estimate moves when the two submaps' lifted depths disagree by the given
-    relative amount (:func:`depth_scale_sensitivity`); NaN when not measured."""
 
 
 def _project(X: np.ndarray, T_cam_frame: np.ndarray, intr) -> tuple[np.ndarray, np.ndarray]:
@@ -329,8 +326,8 @@ def direct_alignment(s1, s2, cands, px: float = 2.0, hypotheses: list[tuple[str,
 
 def depth_scale_sensitivity(s1, s2, cands, T: np.ndarray, rel: float = 0.05, px: float = 2.0,
                             at: np.ndarray | None = None, max_nfev: int = 30) -> float:
-    """Metres the direct estimate ``T`` (T_S1_S2) moves when the two submaps' depths disagree by
-    ``rel``: the pooled reprojection problem is re-solved from ``T`` with submap 1's lifted
+    """Metres the direct estimate ``T`` (T_S1_S2) moves when the two submaps' depths are off by
+    ``rel`` in opposite directions: the pooled reprojection problem is re-solved from ``T`` with submap 1's lifted
     points pushed ``1 + rel`` times as far from their cameras and submap 2's ``1 - rel`` times,
     and the other way round; the larger displacement of the point ``at`` (submap-2 frame; its
     origin when None) is returned.
@@ -354,5 +351,6 @@ def depth_scale_sensitivity(s1, s2, cands, T: np.ndarray, rel: float = 0.05, px:
         sol = least_squares(lambda xi: o.residuals(T @ se3_exp(xi)).ravel(), np.zeros(6), loss="cauchy",
                             f_scale=px, max_nfev=max_nfev, x_scale=0.01)
         Tk = T @ se3_exp(sol.x)
-        worst = max(worst, float(np.linalg.norm((Tk[:3, :3] @ p + Tk[:3, 3]) - (T[:3, :3] @ p + T[:3, 3]))))
+        moved = float(np.linalg.norm((Tk[:3, :3] @ p + Tk[:3, 3]) - (T[:3, :3] @ p + T[:3, 3])))
+        worst = max(worst, moved if np.isfinite(moved) else float("inf"))  # NaN is not "determined"
     return worst

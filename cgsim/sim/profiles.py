@@ -479,6 +479,9 @@ def _ray_route(clear: _Clearance, start, duration: float, prof: _Profile, name: 
     d = np.array([np.cos(yaw), np.sin(yaw)])
     xmin, xmax, ymin, ymax = clear.navmap.extent
     reach = np.arange(0.0, np.hypot(xmax - xmin, ymax - ymin) + 0.1, 0.05)
+    where = f"({float(p0[0]):.2f}, {float(p0[1]):.2f})"
+    if clear.at(p0[None])[0] < 0.15:
+        raise ValueError(f"profile {name!r}: start {where} is not in free space (clearance < 0.15 m)")
     for c in (0.4, 0.25, 0.15):
         if clear.at(p0[None])[0] < c:
             continue
@@ -488,8 +491,8 @@ def _ray_route(clear: _Clearance, start, duration: float, prof: _Profile, name: 
         if length >= 2.0:
             break
     else:
-        raise ValueError(f"profile {name!r}: no free straight line of at least 2 m from {tuple(np.round(p0, 2))} "
-                         f"along yaw {np.degrees(yaw):.1f} deg")
+        raise ValueError(f"profile {name!r}: no free straight line of at least 2 m from {where} "
+                         f"along yaw {np.degrees(yaw):.1f} deg (a wall or obstacle is in the way)")
     a, b = p0, p0 + length * d
     reps = int(np.ceil(prof.speed * duration / length)) + 2
     return np.vstack([a] + [(b, a)[q % 2] for q in range(reps)])

@@ -90,6 +90,17 @@ def test_an_undetermined_translation_is_not_merged(subs):
     cfg = dataclasses.replace(AlignConfig(), max_depth_sensitivity_m=0.0)
     r = align_submaps(subs["A"], subs["B"], cfg)
     assert not r.merged and "does not determine the translation" in r.reason, r.reason
+    places = next(s.info["places"] for s in r.stages if s.name == "direct")
+    assert len(places) == cfg.max_pairs_tried  # every place of the overlap was tried ...
+    assert len({tuple(p["anchor"]) for p in places}) == len(places)  # ... each a different one
+    # a limit that the first place misses and a later one meets: that later one is merged
+    sens = [p["depth_sensitivity_m"] for p in places]
+    assert min(sens[1:]) < sens[0], sens  # this scene's first place is not its best-determined
+    lim = 0.5 * (min(sens[1:]) + sens[0])
+    k = next(i for i, v in enumerate(sens) if v <= lim)
+    r2 = align_submaps(subs["A"], subs["B"], dataclasses.replace(AlignConfig(), max_depth_sensitivity_m=lim))
+    assert r2.merged and [r2.candidate.i, r2.candidate.j] == places[k]["anchor"]
+    assert r2.depth_sensitivity_m == pytest.approx(sens[k])
     gm = GlobalMap(cfg)
     gm.add(subs["A"])
     gm.add(subs["B"])

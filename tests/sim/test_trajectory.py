@@ -304,8 +304,10 @@ def test_straight_profile_with_a_heading_walks_along_it_to_the_wall_and_back():
     assert p[back:, 0].min() < 5.0                     # and walks back
     fwd = tr.pose(np.array([1.0]))[0][:3, 2]           # camera looks along the walk at first
     assert fwd[0] > 0.9
-    with pytest.raises(ValueError, match="straight line of at least 2 m from"):
-        make_trajectory("fast-straight", hall(), 5.0, np.random.default_rng(0), start=(19.5, 1.0, 0.0))
+    with pytest.raises(ValueError, match=r"straight line of at least 2 m from \(18.50, 1.00\)"):
+        make_trajectory("fast-straight", hall(), 5.0, np.random.default_rng(0), start=(18.5, 1.0, 0.0))
+    with pytest.raises(ValueError, match="not in free space"):
+        make_trajectory("fast-straight", hall(), 5.0, np.random.default_rng(0), start=(19.95, 1.0, 0.0))
 
 
 def test_mixed_agents_in_two_rooms():
