@@ -137,7 +137,9 @@ def verification_scores(small, depth, pairs, cov, enc, seed: int) -> dict:
     ``verified_then_cosine`` (verified pairs first, by cosine, then the rest by cosine),
     ``inliers_plus_cosine`` (epipolar inliers + 50 x cosine, a soft combination) and
     ``verified_then_overlap`` (verified pairs by the covisibility that their estimated relative
-    pose and the estimated depths predict, then the rest by cosine)."""
+    pose and the estimated depths predict, then the rest by cosine). Differences from the server:
+    no 0.3 m minimum depth (the server's rendered keyframe depth has one), all pairs verified
+    instead of each keyframe's best proposals."""
     import cv2
 
     from cgsim.models.depth import get_depth_model
@@ -167,20 +169,34 @@ def verification_scores(small, depth, pairs, cov, enc, seed: int) -> dict:
     amb = (cov > AMBIGUOUS[0]) & (cov < AMBIGUOUS[1])
     out = {"verified_pairs": int(ok.sum()), "verified_covisible_pairs": int(np.sum(ok & pos)),
            "recall_of_verification": float(np.sum(ok & pos) / max(int(pos.sum()), 1)),
-           "precision_of_verification": float(np.sum(ok & pos) / max(int(ok.sum()), 1)), "seconds": 0.0}
+           "precision_of_verification": float(np.sum(ok & pos) / max(int(ok.sum()), 1)), "seconds": 0.0,
+           "by_covisibility": {}}
+    edges = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 1.01]
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        band = (cov >= lo) & (cov < hi)
+        out["by_covisibility"][f"{lo:g}-{min(hi, 1.0):g}"] = {
+            "pairs": int(band.sum()), "verified_fraction": float(ok[band].mean()) if band.any() else float("nan"),
+            "median_epipolar_inliers": float(np.median(n_in[band])) if band.any() else float("nan")}
     for name, sc in (("verified_then_cosine", np.where(ok, 2.0 + s, s)),
                      ("inliers_plus_cosine", n_in + 50.0 * s),
                      ("verified_then_overlap", np.where(ok, 2.0 + est, s))):
         p06, _ = precision_at_recall(sc, pos, 0.6)
         p06c, _ = precision_at_recall(sc[~amb], pos[~amb], 0.6)
-        out[name] = {"precision_at_recall_0.6": p06, "precision_at_recall_0.6_without_ambiguous": p06c}
+        p03, _ = precision_at_recall(sc, pos, 0.3)   # inside the verified head (recall 0.37)
+        pr, rc, _ = precision_recall(sc, pos)
+        out[name] = {"precision_at_recall_0.6": p06, "precision_at_recall_0.6_without_ambiguous": p06c,
+                     "precision_at_recall_0.3": p03, "average_precision": float(np.sum(np.diff(np.r_[0.0, rc]) * pr))}
     out["seconds"] = time.perf_counter() - t0
     print(f"verification: {out['verified_pairs']} pairs verified, {out['verified_covisible_pairs']} covisible "
           f"(recall {out['recall_of_verification']:.3f}, precision {out['precision_of_verification']:.3f}), "
           f"{out['seconds']:.0f} s")
     for name in ("verified_then_cosine", "inliers_plus_cosine", "verified_then_overlap"):
         print(f"  {name:24} P@R0.6 {out[name]['precision_at_recall_0.6']:.3f}  "
-              f"P* {out[name]['precision_at_recall_0.6_without_ambiguous']:.3f}")
+              f"P* {out[name]['precision_at_recall_0.6_without_ambiguous']:.3f}  "
+              f"P@R0.3 {out[name]['precision_at_recall_0.3']:.3f}  AP {out[name]['average_precision']:.3f}")
+    for band, v in out["by_covisibility"].items():
+        print(f"  covisibility {band:9} {v['pairs']:5d} pairs, verified {v['verified_fraction']:.3f}, "
+              f"median epipolar inliers {v['median_epipolar_inliers']:.0f}")
     return out
 
 
