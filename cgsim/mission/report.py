@@ -73,12 +73,15 @@ def metrics_table(metrics: dict) -> str:
 
 def pairs_table(metrics: dict) -> str:
     """Per pair: the error at the matched keyframes (``trans_err_m``, docs/metrics.md) and the
-    error against the all-keyframe fit (``trans_err_fit_m``, includes the agents' drift)."""
+    error against the all-keyframe fit (``trans_err_fit_m``, includes the agents' drift), and how
+    far the estimate moves under opposite 5 % depth errors (``depth_sensitivity_m``, no ground truth
+    needed: > 50 cm is not merged, docs/alignment.md)."""
     rows = [[str(p["a"]), str(p["b"]), fmt(p.get("merged")), fmt(_cm(p.get("trans_err_m"))), fmt(p.get("rot_err_deg")),
              fmt(_cm(p.get("trans_err_fit_m"))), fmt(p.get("rot_err_fit_deg")),
-             fmt(p.get("seconds")), str(p.get("reason") or "")] for p in metrics.get("pairs", [])]
+             fmt(_cm(p.get("depth_sensitivity_m"))), fmt(p.get("seconds")), str(p.get("reason") or "")]
+            for p in metrics.get("pairs", [])]
     return _md_table(["a", "b", "merged", "trans err [cm]", "rot err [deg]", "trans err, all-KF fit [cm]",
-                      "rot err, all-KF fit [deg]", "seconds", "reason"], rows)
+                      "rot err, all-KF fit [deg]", "depth sensitivity [cm]", "seconds", "reason"], rows)
 
 
 SUMMARY_KEYS = (
