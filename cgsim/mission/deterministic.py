@@ -218,7 +218,8 @@ class AgentLoop:
     """
 
     def __init__(self, name: str, agent_id: int, slam_config, intrinsics, T_cam_imu, depth_model, encoder,
-                 client=None, *, dynamic: bool = True, match_threshold: float = 0.2, encode_every: int = 1) -> None:
+                 client=None, *, dynamic: bool = True, match_threshold: float = 0.2, encode_every: int = 1,
+                 dense_interval: tuple[int, int] = (1, 2)) -> None:
         from agents.agent import SlamAgent
         from agents.collab_client import DynamicKeyframing
 
@@ -232,7 +233,8 @@ class AgentLoop:
         self.dk = None
         if dynamic:
             self.dk = DynamicKeyframing(encoder, match_threshold, encode_every=encode_every,
-                                        base=(slam_config.keyframe.min_interval, slam_config.keyframe.max_interval))
+                                        base=(slam_config.keyframe.min_interval, slam_config.keyframe.max_interval),
+                                        dense=tuple(dense_interval))
         self.kf_enc: dict[int, np.ndarray] = {}
         self.gt_poses: list[np.ndarray] = []
         self.gt_times: list[float] = []
@@ -452,7 +454,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
         client = CollabClient(aid, make_agent_endpoint(aid, net.endpoint(aid), key, clock))
         loops.append(AgentLoop(a.name, aid, cfg, world.intrinsics(i), world.T_cam_imu, depth_model, encoder, client,
                                dynamic=enc_info["dynamic_keyframing"], match_threshold=spec.collab.match_threshold,
-                               encode_every=spec.collab.encode_every))
+                               encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval))
         loops[-1].start()
 
     bw_t: list[float] = []

@@ -359,7 +359,7 @@ def agent_main(argv: list[str] | None = None) -> int:
     client = CollabClient(args.agent_id, make_agent_endpoint(args.agent_id, channel, key, clock))
     loop = AgentLoop(args.agent, args.agent_id, cfg, seq.intrinsics, seq.T_cam_imu, depth_model, encoder, client,
                      dynamic=enc_info["dynamic_keyframing"], match_threshold=spec.collab.match_threshold,
-                     encode_every=spec.collab.encode_every)
+                     encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval)
     loop.start()
     bw = {"t": [], "up": [], "down": []}
 

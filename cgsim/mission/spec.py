@@ -146,6 +146,9 @@ class CollabSpec:
     """Network step of the lockstep loop, simulation seconds."""
     merge: bool = True
     """Align and merge the submaps into a global map (False: only collect them)."""
+    dense_interval: tuple[int, int] = (1, 2)
+    """Keyframe (min, max) interval in frames while dynamic keyframing densifies (the SLAM's
+    own is ``keyframe.min_interval`` / ``max_interval``, 2 / 5)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -444,10 +447,16 @@ def _collab(d) -> CollabSpec:
     dt = _num(d.get("net_dt_s", c.net_dt_s), "collab.net_dt_s", positive=True)
     if dt > 0.1:
         raise MissionError("collab.net_dt_s", f"expected <= 0.1 s (retransmission timers), got {dt}")
+    di = d.get("dense_interval", c.dense_interval)
+    if not isinstance(di, (list, tuple)) or len(di) != 2:
+        raise MissionError("collab.dense_interval", f"expected [min, max] keyframe interval in frames, got {di!r}")
+    di = (_int(di[0], "collab.dense_interval[0]", 1), _int(di[1], "collab.dense_interval[1]", 1))
+    if di[0] > di[1]:
+        raise MissionError("collab.dense_interval", f"expected min <= max, got {list(di)}")
     return CollabSpec(_bool(d.get("dynamic_keyframing", c.dynamic_keyframing), "collab.dynamic_keyframing"), thr,
                       _int(d.get("encode_every", c.encode_every), "collab.encode_every", 1),
                       _num(d.get("upload_deadline_s", c.upload_deadline_s), "collab.upload_deadline_s", positive=True),
-                      dt, _bool(d.get("merge", c.merge), "collab.merge"))
+                      dt, _bool(d.get("merge", c.merge), "collab.merge"), di)
 
 
 def parse_mission(d: dict, source: str | Path | None = None) -> MissionSpec:

@@ -40,6 +40,9 @@ def bad(**changes):
     (bad(seed=1.5), "seed: expected an integer"),
     (bad(color="red"), "color: unknown field"),
     (bad(collab={"match_threshold": 2}), "collab.match_threshold: expected a cosine similarity"),
+    (bad(collab={"dense_interval": [3, 2]}), "collab.dense_interval: expected min <= max"),
+    (bad(collab={"dense_interval": 2}), "collab.dense_interval: expected [min, max]"),
+    (bad(collab={"dense_interval": [0, 2]}), "collab.dense_interval[0]: expected an integer >= 1"),
     (bad(imu_rate_hz=5, fps=10), "imu_rate_hz: must be >= fps"),
     (bad(realism="blurry"), "realism: "),
 ])
@@ -47,6 +50,11 @@ def test_validation_errors_name_the_field(d, start):
     with pytest.raises(MissionError) as e:
         parse_mission(d)
     assert str(e.value).startswith(start), str(e.value)
+
+
+def test_dense_interval_parses_and_defaults():
+    assert parse_mission(bad()).collab.dense_interval == (1, 2)
+    assert parse_mission(bad(collab={"dense_interval": [2, 3]})).collab.dense_interval == (2, 3)
 
 
 def test_slam_override_error_names_the_dotted_field():
