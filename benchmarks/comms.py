@@ -51,6 +51,7 @@ from cgsim.comms import (  # noqa: E402
     split_payload,
 )
 from cgsim.comms.messages import max_message_size  # noqa: E402
+from cgsim.comms.scenario import upload_with_encodings  # noqa: E402
 from cgsim.types import CameraIntrinsics  # noqa: E402
 
 KEY = b"benchmark-mission-key-0123456789"
@@ -162,41 +163,17 @@ CC_LINKS = {
 
 def cc_once(size, link: LinkConfig, seed, cc, enc_every=0.25, dt=0.002, max_s=900.0):
     """One upload of ``size`` random bytes with encodings sent alongside; numbers in sim time."""
-    clock = ManualClock()
-    net = SimulatedNetwork(clock, seed=seed, default=link)
-    rcfg = ReliableConfig(congestion_control=cc)
-    agent = ReliableEndpoint(1, net.endpoint(1), KEY, clock, config=rcfg)
-    server = ReliableEndpoint(SERVER_ID, net.endpoint(SERVER_ID), KEY, clock, config=rcfg)
-    blob = np.random.default_rng(seed).bytes(size)
-    msg = Submap(1, 0, blob, (), np.zeros((0, 4, 4), np.float32), np.zeros(0), K, np.zeros((0, 0), np.float16))
-    mid = agent.send(msg, SERVER_ID)
-    rng = np.random.default_rng(seed + 1000)
-    sent_at, latency, ok = {}, {}, False
-    next_enc, k = 0.5, 0
     t0 = time.perf_counter()
-    while clock.now < max_s:
-        if agent.transfer_status(mid, SERVER_ID).state == "sending" and clock.now >= next_enc:
-            sent_at[k] = clock.now  # int8 976-d: one datagram, as agents send them
-            agent.send(KeyframeEncoding(1, k, clock.now, rng.normal(size=976), "int8"), SERVER_ID)
-            k, next_enc = k + 1, next_enc + enc_every
-        clock.advance(dt)
-        agent.poll()
-        for r in server.poll():
-            if isinstance(r.message, KeyframeEncoding):
-                latency[r.message.keyframe_id] = clock.now - sent_at[r.message.keyframe_id]
-            else:
-                ok = r.message.gaussians == blob
-        if agent.pending_transfers == 0 and len(latency) == k:
-            break
-    st = agent.transfer_status(mid, SERVER_ID)
-    up = (st.finished if st.finished is not None else clock.now) - st.started
-    lat = np.array(sorted(latency.values())) if latency else np.array([np.nan])
-    ctl = agent.congestion(SERVER_ID)
-    link_up = net.link(1, SERVER_ID).stats
-    return {"ok": bool(ok and st.state == "done" and len(latency) == k), "upload_s": up,
-            "goodput_kBps": size / up / 1e3, "encodings": k,
+    run = upload_with_encodings(link, cc, KEY, K, size, seed, seed + 1000, enc_every, dt, max_s)
+    st = run.status
+    up = (st.finished if st.finished is not None else run.clock.now) - st.started
+    lat = np.array(sorted(run.latency.values())) if run.latency else np.array([np.nan])
+    ctl = run.agent.congestion(SERVER_ID)
+    link_up = run.net.link(1, SERVER_ID).stats
+    return {"ok": bool(run.ok and st.state == "done" and len(run.latency) == run.encodings), "upload_s": up,
+            "goodput_kBps": size / up / 1e3, "encodings": run.encodings,
             "enc_p50_ms": float(np.percentile(lat, 50)) * 1e3, "enc_p95_ms": float(np.percentile(lat, 95)) * 1e3,
-            "retransmitted_kB": agent.stats.bytes_retransmitted / 1e3,
+            "retransmitted_kB": run.agent.stats.bytes_retransmitted / 1e3,
             "queue_drops": link_up.dropped.get("queue_full", 0),
             "rate_estimate_kBps": ctl.btl_bw / 1e3 if ctl else None, "min_rtt_ms": ctl.min_rtt * 1e3 if ctl else None,
             "wall_s": time.perf_counter() - t0}

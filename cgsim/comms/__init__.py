@@ -6,6 +6,7 @@ Layers, bottom up (docs/protocol.md describes the bytes):
   messages.py                        the message dataclasses and their payload layouts
   fragment.py                        splitting messages into datagrams, bounded reassembly
   reliable.py                        ReliableEndpoint: all of the above + selective-repeat ARQ
+  scenario.py                        scripted traffic (a submap upload with encodings) for tests and benchmarks
 
 Typical use::
 

@@ -26,6 +26,7 @@ from cgsim.comms import (
     SimulatedNetwork,
     Submap,
 )
+from cgsim.comms import scenario
 from cgsim.comms.congestion import PROBE_BW, BbrLite
 from cgsim.types import CameraIntrinsics
 
@@ -40,45 +41,21 @@ def link(loss=0.0, **kw):
 
 
 def blob_submap(size, seed):
-    blob = np.random.default_rng(seed).bytes(size)
-    return blob, Submap(1, 0, blob, (), np.zeros((0, 4, 4), np.float32), np.zeros(0), K, np.zeros((0, 0), np.float16))
+    return scenario.blob_submap(size, seed, K)
 
 
 def upload(cfg: LinkConfig, cc: str, size: int = 1_000_000, seed: int = 0, enc_every: float = 0.25, max_s=600.0):
     """A submap upload with a one-datagram encoding (int8 976-d, as agents send) every
-    ``enc_every`` s while it lasts. Returns the numbers, the agent and the network."""
-    clock = ManualClock()
-    net = SimulatedNetwork(clock, seed=seed, default=cfg)
-    rcfg = ReliableConfig(congestion_control=cc)
-    agent = ReliableEndpoint(1, net.endpoint(1), KEY, clock, config=rcfg)
-    server = ReliableEndpoint(SERVER_ID, net.endpoint(SERVER_ID), KEY, clock, config=rcfg)
-    blob, msg = blob_submap(size, seed)
-    mid = agent.send(msg, SERVER_ID)
-    rng = np.random.default_rng(seed + 1)
-    sent_at, latency, ok = {}, {}, False
-    next_enc, k = 0.5, 0
-    while clock.now < max_s:
-        if agent.transfer_status(mid, SERVER_ID).state == "sending" and clock.now >= next_enc:
-            sent_at[k] = clock.now
-            agent.send(KeyframeEncoding(1, k, clock.now, rng.normal(size=976), "int8"), SERVER_ID)
-            k, next_enc = k + 1, next_enc + enc_every
-        clock.advance(0.002)
-        agent.poll()
-        for r in server.poll():
-            if isinstance(r.message, KeyframeEncoding):
-                latency[r.message.keyframe_id] = clock.now - sent_at[r.message.keyframe_id]
-            else:
-                ok = r.message.gaussians == blob
-        if agent.pending_transfers == 0 and len(latency) == k:
-            break
-    st = agent.transfer_status(mid, SERVER_ID)
-    assert st.state == "done" and ok and len(latency) == k > 0
+    ``enc_every`` s while it lasts (cgsim.comms.scenario). Returns the numbers, the agent and the network."""
+    run = scenario.upload_with_encodings(cfg, cc, KEY, K, size, seed, seed + 1, enc_every, 0.002, max_s)
+    st, latency, sent_at = run.status, run.latency, run.sent_at
+    assert st.state == "done" and run.ok and len(latency) == run.encodings > 0
     lat = np.array(sorted(latency.values()))
     return {"upload_s": st.finished - st.started, "goodput": size / (st.finished - st.started),
             "p50": float(np.percentile(lat, 50)), "p95": float(np.percentile(lat, 95)), "max": float(lat.max()),
-            "retx_bytes": agent.stats.bytes_retransmitted, "end": clock.now,
+            "retx_bytes": run.agent.stats.bytes_retransmitted, "end": run.clock.now,
             "latency_by_send_time": {sent_at[i]: latency[i] for i in latency},
-            "queue_drops": net.link(1, SERVER_ID).stats.dropped.get("queue_full", 0)}, agent, net
+            "queue_drops": run.net.link(1, SERVER_ID).stats.dropped.get("queue_full", 0)}, run.agent, run.net
 
 
 @pytest.fixture(scope="module")
