@@ -130,7 +130,7 @@ def pair_metrics(M, pairs, cov, agent, C):
     }
 
 
-def verification_scores(small, depth, pairs, cov, enc, seed: int) -> dict:
+def verification_scores(small, depth, pairs, cov, Zw, seed: int) -> dict:
     """Place recognition as the server does it: the encoding's cosine, then the geometric
     verification of server/candidates.py (SIFT, essential-matrix RANSAC, 3D-3D consensus on the
     *simulated* metric depth at 160x120, what agents have). Scorings of every cross-agent pair:
@@ -154,8 +154,7 @@ def verification_scores(small, depth, pairs, cov, enc, seed: int) -> dict:
     dm = get_depth_model("simulated", seed=seed)
     dgt = [cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST) for d in depth]
     dest = [dm.estimate(small[i], intr.K, gt_depth=dgt[i]).depth for i in range(n)]
-    Z = np.stack([encoding_from_bytes(encoding_to_bytes(enc.encode(im)), enc.dim) for im in small])
-    S = similarity_matrix(Z, Z)
+    S = similarity_matrix(Zw, Zw)  # Zw: the wire-form encodings of ``small``
     cfg = CandidateConfig()
     F = [extract_features(im, cfg.feature, cfg.max_features, cfg.min_width) for im in small]
     ok, n_in, est = np.zeros(len(pairs), bool), np.zeros(len(pairs)), np.full(len(pairs), -1.0)
@@ -286,13 +285,14 @@ def main(argv=None) -> int:
             "top1_precision": top1, "encode_ms_median": float(q[1]), "encode_ms_iqr": [float(q[0]), float(q[2])],
         }
         if res_name == "160x120":      # the encoder area-resizes: 320x240 gives the same encodings
+            Zw_small = Zw
             kf_t = np.zeros(n)
             for g in np.unique(agent):
                 kf_t[agent == g] = np.arange(int(np.sum(agent == g))) * a.kf_dt
             results[res_name]["scoring"] = {k: pair_metrics(M, pairs, cov, agent, C)
                                             for k, M in scorings(Zw, agent, kf_t, seq, a.context_weight).items()}
     if a.verify:
-        results["160x120"]["verification"] = verification_scores(small, depth, pairs, cov, enc, a.seed)
+        results["160x120"]["verification"] = verification_scores(small, depth, pairs, cov, Zw_small, a.seed)
     from cgsim.comms.messages import KeyframeEncoding
 
     wire = {q: len(KeyframeEncoding(0, 0, 0.0, Z[0], q).encode()) for q in ("float16", "int8")}
