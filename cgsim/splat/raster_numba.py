@@ -192,14 +192,60 @@ def _project(means, quats, log_scales, logits, Rcw, tcw, fx, fy, cx, cy, width, 
         valid[i] = True
 
 
+@njit(parallel=True, **_opts)
+def _plane_slopes(means, quats, log_scales, Rcw, tcw, fx, fy, cx, cy, valid, flat_max, reach, slope):
+    """Per-Gaussian planar-depth terms for ``forward(..., planar_depth=True)``.
+
+    A flat Gaussian (smallest scale <= ``flat_max`` x the middle one) is a piece of the plane
+    through its mean mu with its shortest axis as normal n (camera frame). Along the ray of
+    pixel (u, v) that plane lies at z = d / (n . r), r = ((u - cx) / fx, (v - cy) / fy, 1),
+    d = n . mu, i.e. z = d / (a u + b v + c) with a = n_x / fx, b = n_y / fy and
+    c = n_z - a cx - b cy. ``slope`` [N, 5] gets (a, b, c, d, e): the compositing uses the
+    plane depth where it lies within e of the centre depth (e = 3 x the largest scale +
+    ``reach`` x the centre depth: the splat's own extent, plus the depth a pixel's footprint
+    spans on a grazing surface) and clamps it there. Non-flat Gaussians and planes seen
+    nearly edge-on (|n . mu| < 0.02 |mu|) keep their centre depth (all zero)."""
+    for i in prange(means.shape[0]):
+        for k in range(5):
+            slope[i, k] = 0.0
+        if not valid[i]:
+            continue
+        l0, l1, l2 = float(log_scales[i, 0]), float(log_scales[i, 1]), float(log_scales[i, 2])
+        kmin = 0 if (l0 <= l1 and l0 <= l2) else (1 if l1 <= l2 else 2)
+        lmin = min(l0, min(l1, l2))
+        lmax = max(l0, max(l1, l2))
+        lmid = l0 + l1 + l2 - lmin - lmax
+        if lmin - lmid > math.log(flat_max):
+            continue
+        R = _quat_rot(float(quats[i, 0]), float(quats[i, 1]), float(quats[i, 2]), float(quats[i, 3]))[5]
+        nwx, nwy, nwz = R[kmin], R[3 + kmin], R[6 + kmin]        # column kmin: the normal
+        ncx = Rcw[0, 0] * nwx + Rcw[0, 1] * nwy + Rcw[0, 2] * nwz
+        ncy = Rcw[1, 0] * nwx + Rcw[1, 1] * nwy + Rcw[1, 2] * nwz
+        ncz = Rcw[2, 0] * nwx + Rcw[2, 1] * nwy + Rcw[2, 2] * nwz
+        mx, my, mz = float(means[i, 0]), float(means[i, 1]), float(means[i, 2])
+        px = Rcw[0, 0] * mx + Rcw[0, 1] * my + Rcw[0, 2] * mz + tcw[0]
+        py = Rcw[1, 0] * mx + Rcw[1, 1] * my + Rcw[1, 2] * mz + tcw[1]
+        pz = Rcw[2, 0] * mx + Rcw[2, 1] * my + Rcw[2, 2] * mz + tcw[2]
+        d = ncx * px + ncy * py + ncz * pz
+        if abs(d) < 0.02 * math.sqrt(px * px + py * py + pz * pz):
+            continue
+        a, b = ncx / fx, ncy / fy
+        slope[i, 0] = a
+        slope[i, 1] = b
+        slope[i, 2] = ncz - a * cx - b * cy
+        slope[i, 3] = d
+        slope[i, 4] = 3.0 * math.exp(lmax) + reach * pz
+
+
 @njit(**_opts)
 def _bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors, tile, ntx,
-                soa, box, start, log_start):
+                soa, box, start, log_start, slope):
     """Gather the visible Gaussians and count (tile, Gaussian) pairs.
 
     ``order`` [V] holds the visible Gaussians in increasing depth; rank r = position in it.
-    Fills the depth-sorted SoA table ``soa`` [V, 11] = (u, v, z, A, B, C, opacity, qmax,
-    r, g, b) and ``box`` [V, 4]; ``start`` [ntiles + 1] becomes the prefix sums of pairs
+    Fills the depth-sorted SoA table ``soa`` [V, 16] = (u, v, z, A, B, C, opacity, qmax,
+    r, g, b, then the planar-depth terms of ``slope`` [N, 5], or zeros when it has one row)
+    and ``box`` [V, 4]; ``start`` [ntiles + 1] becomes the prefix sums of pairs
     per tile and ``log_start`` [ntiles + 1] the prefix sums of each tile's sum of
     (box ∩ tile) areas, an upper bound on its contributions that sizes the forward's
     contribution log. Returns the number of pairs.
@@ -214,6 +260,9 @@ def _bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors, tile
         soa[k, 3], soa[k, 4], soa[k, 5] = conA[g], conB[g], conC[g]
         soa[k, 6], soa[k, 7] = opac[g], qmax[g]
         soa[k, 8], soa[k, 9], soa[k, 10] = colors[g, 0], colors[g, 1], colors[g, 2]
+        planar = slope.shape[0] == u.shape[0]
+        for c in range(5):
+            soa[k, 11 + c] = slope[g, c] if planar else 0.0
         bx0, bx1, by0, by1 = bbox[g, 0], bbox[g, 1], bbox[g, 2], bbox[g, 3]
         box[k, 0], box[k, 1], box[k, 2], box[k, 3] = bx0, bx1, by0, by1
         for ty in range(by0 // tile, by1 // tile + 1):
@@ -262,8 +311,12 @@ def _row_span(gu, A, invA, Bdy, Cdy2, qm, x0, x1):
 @njit(parallel=True, **_opts)
 def _composite_fwd(start, pairs, soa, box, width, height, tile, ntx,
                    out_color, out_dacc, out_O, out_T, out_last, tile_jmax, n_eval,
-                   record, log_start, log_code, log_G, pair_end):
+                   record, log_start, log_code, log_G, pair_end, planar):
     """Front-to-back compositing per tile; see module docstring.
+
+    ``planar``: accumulate each Gaussian's plane depth at the pixel (``soa`` columns 11-15,
+    :func:`_plane_slopes`) instead of its centre depth (forward only: the backward
+    differentiates the centre depth).
 
     ``out_color``/``out_dacc``/``out_O`` are in the caller's dtype (float32 or float64;
     the accumulation is float64 in tile-local arrays); ``out_T`` (float64) and
@@ -307,6 +360,7 @@ def _composite_fwd(start, pairs, soa, box, width, height, tile, ntx,
             # cheaper than a sqrt per row; measured ~15% on the room scene.
             span = x1 - x0 >= SPAN_MIN_WIDTH
             r, gg, bb = soa[k, 8], soa[k, 9], soa[k, 10]
+            pa, pb, pc, pd, pe = soa[k, 11], soa[k, 12], soa[k, 13], soa[k, 14], soa[k, 15]
             for py in range(y0, y1 + 1):
                 dy = py - gv
                 by = 2.0 * B * dy
@@ -343,7 +397,12 @@ def _composite_fwd(start, pairs, soa, box, width, height, tile, ntx,
                     cr[p] += w * r
                     cg[p] += w * gg
                     cb[p] += w * bb
-                    da[p] += w * gz
+                    if planar and pe > 0.0:
+                        den = pa * px + pb * py + pc
+                        zp = pd / den if den * pd > 0.0 else gz + pe
+                        da[p] += w * min(max(zp, gz - pe), gz + pe)
+                    else:
+                        da[p] += w * gz
                     T[p] = nT
                     last[p] = j
                     jmax = j
@@ -747,8 +806,8 @@ def _serial(par):
     return njit(**_opts)(fn)
 
 
-_PAR = dict(project=_project, composite_fwd=_composite_fwd, composite_bwd=_composite_bwd,
-            composite_bwd_log=_composite_bwd_log, project_bwd=_project_bwd)
+_PAR = dict(project=_project, plane_slopes=_plane_slopes, composite_fwd=_composite_fwd,
+            composite_bwd=_composite_bwd, composite_bwd_log=_composite_bwd_log, project_bwd=_project_bwd)
 _SER = {k: _serial(f) for k, f in _PAR.items()}
 
 
@@ -914,14 +973,24 @@ def _c(a: np.ndarray) -> np.ndarray:
 
 
 def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy,
-            width, height, near, far, tile=16, record=True) -> ForwardState:
+            width, height, near, far, tile=16, record=True, planar_depth=False,
+            flat_max=0.5, reach=0.2) -> ForwardState:
     """Render. Gaussian inputs are numpy arrays of one dtype, float32 or float64 (means
     [N, 3], quats [N, 4], log_scales [N, 3], logits [N], colors [N, 3]); they are read in
     place (not copied) and all arithmetic is float64. R_cw [3, 3], t_cw [3] world->camera.
     The image outputs come back in the Gaussians' dtype. ``record`` keeps the
     contribution log the fast backward replays (~12 bytes per contribution, a few MB);
     pass False for a forward that will not be differentiated.
+
+    ``planar_depth``: ``depth_acc`` accumulates each flat Gaussian's plane depth at the pixel
+    instead of its centre depth (:func:`_plane_slopes`; smallest scale <= ``flat_max`` x the
+    middle one; at most 3 x its largest scale + ``reach`` x its depth away from the centre). The expected depth of opaque splats on a slanted surface (a floor seen at a
+    grazing angle) is biased towards the camera when each splat counts with its centre depth:
+    the front splats covering a pixel have the larger weights. With plane depths every splat
+    of the surface reports the surface's depth at that pixel. Forward only (no ``record``).
     """
+    if planar_depth and record:
+        raise ValueError("forward: planar_depth renders are not differentiable; pass record=False")
     kern = _apply_threads()
     means, quats, log_scales, logits, colors = (_c(x) for x in (means, quats, log_scales,
                                                                  logits, colors))
@@ -945,12 +1014,17 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     ntiles = ntx * nty
     nv = order.shape[0]
     ls = _lease()
-    soa = ls.get("soa", (nv, 11))
+    soa = ls.get("soa", (nv, 16))
     box = ls.get("box", (nv, 4), np.int32)
     start = ls.get("start", (ntiles + 1,), np.int64)
     log_start = ls.get("log_start", (ntiles + 1,), np.int64)
+    slope = _NOSLOPE
+    if planar_depth and n:
+        slope = _scratch.get("slope", (n, 5))
+        kern["plane_slopes"](means, quats, log_scales, R_cw, t_cw, fx, fy, cx, cy, valid, float(flat_max),
+                             float(reach), slope)
     npairs = int(_bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors,
-                             tile, ntx, soa, box, start, log_start))
+                             tile, ntx, soa, box, start, log_start, slope))
     pairs = ls.get("pairs", (npairs,), np.int32)
     _bin_fill(box, tile, ntx, start, _scratch.get("fill", (ntiles,), np.int64), pairs)
     record = bool(record) and tile <= 0xFFFF
@@ -970,7 +1044,7 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     n_eval = _scratch.get("n_eval_f", (ntx * nty,), np.int64)
     kern["composite_fwd"](start, pairs, soa, box, width, height, tile, ntx,
                    color, depth_acc, opacity, T_final, last, tile_jmax, n_eval,
-                   record, log_start, log_code, log_G, pair_end)
+                   record, log_start, log_code, log_G, pair_end, bool(planar_depth))
     st = ForwardState(means, quats, log_scales, logits, R_cw, t_cw, fx, fy, lims,
                       width, height, tile, ntx, valid, radii, order, soa, box, start, pairs,
                       color, depth_acc, opacity, T_final, last, tile_jmax, int(n_eval.sum()))
@@ -981,6 +1055,7 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
 
 
 _NOLOG_I = np.zeros(1, np.int32)
+_NOSLOPE = np.zeros((1, 5))
 _NOLOG_F = np.zeros(1)
 _NOLOG_J = np.zeros(1, np.int64)
 

@@ -217,7 +217,8 @@ def _gsplat_usable(device: torch.device) -> bool:
 
 def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str = "auto",
            background=None, pose_delta: torch.Tensor | None = None, pose_only: bool = False,
-           near: float = 0.01, far: float = 100.0, tile_size: int = 16) -> RenderOutput:
+           near: float = 0.01, far: float = 100.0, tile_size: int = 16,
+           depth_mode: str = "expected") -> RenderOutput:
     """Render a Gaussian map from one camera, differentiably.
 
     Args:
@@ -236,6 +237,12 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
             parameter chain.
         near, far: depth range in metres; Gaussians with mean z outside are culled.
         tile_size: tile edge in pixels for binning (16 default).
+        depth_mode: "expected" (sum_i w_i z_i / O with each Gaussian's centre depth z_i, the
+            usual 3DGS depth) or "planar" (each flat Gaussian contributes the depth of its
+            own plane along the pixel's ray: unbiased on slanted surfaces, where the centre
+            depths of the front splats pull the expected depth towards the camera;
+            ``raster_numba.forward``). "planar" is numba only and not differentiable: call it
+            under ``torch.no_grad()`` or with tensors that need no gradient.
     Returns:
         :class:`RenderOutput`.
     Raises:
@@ -244,6 +251,8 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
     """
     if backend not in BACKENDS:
         raise ValueError(f"render: backend must be one of {BACKENDS}, got {backend!r}")
+    if depth_mode not in ("expected", "planar"):
+        raise ValueError(f"render: depth_mode must be 'expected' or 'planar', got {depth_mode!r}")
     width, height = int(width), int(height)
     if width <= 0 or height <= 0:
         raise ValueError(f"render: width and height must be positive, got {width}x{height}")
@@ -253,6 +262,17 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
     dt, dev = g["means"].dtype, g["means"].device
     if backend == "auto":
         backend = "gsplat" if _gsplat_usable(dev) else "numba"
+    planar = depth_mode == "planar"
+    if planar:
+        if backend != "numba":
+            raise ValueError(f"render: depth_mode='planar' needs the numba backend, got {backend!r}")
+        wants_grad = torch.is_grad_enabled() and (
+            any(t.requires_grad for t in g.values())
+            or (isinstance(pose_delta, torch.Tensor) and pose_delta.requires_grad)
+            or (isinstance(T_world_cam, torch.Tensor) and T_world_cam.requires_grad))
+        if wants_grad:
+            raise ValueError("render: depth_mode='planar' is not differentiable; render under "
+                             "torch.no_grad() or detach the inputs")
     # The numba backend composes the camera in float64 numpy and chains the pose gradient
     # itself (se3_exp_vjp), unless T_world_cam itself needs a gradient: then the camera is
     # built with torch ops as for the other backends.
@@ -281,7 +301,8 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
         if dev.type != "cpu":
             raise ValueError("render: the numba backend needs CPU tensors; use backend='gsplat' on CUDA")
         R0 = T64[:3, :3].T.copy()
-        cfg = _NumbaCfg(cam, tile_size, R0, -(R0 @ T64[:3, 3]), grad=torch.is_grad_enabled())
+        cfg = _NumbaCfg(cam, tile_size, R0, -(R0 @ T64[:3, 3]), grad=torch.is_grad_enabled(),
+                        planar=planar)
         color, dacc, opac, visible, radii = _NumbaRasterize.apply(*gt, pose_delta, None, None, cfg)
         n_eval = cfg.n_eval
     else:
@@ -293,7 +314,7 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
             from .raster_gsplat import rasterize_gsplat
             color, dacc, opac, visible, radii = rasterize_gsplat(*gt, R_cw, t_cw, cam, tile=tile_size)
         else:
-            cfg = _NumbaCfg(cam, tile_size, None, None, grad=torch.is_grad_enabled())
+            cfg = _NumbaCfg(cam, tile_size, None, None, grad=torch.is_grad_enabled(), planar=planar)
             color, dacc, opac, visible, radii = _NumbaRasterize.apply(*gt, None, R_cw, t_cw, cfg)
             n_eval = cfg.n_eval
 
@@ -319,6 +340,7 @@ class _NumbaCfg:
     t0: np.ndarray | None
     n_eval: int = -1
     grad: bool = True          # grad mode at the call (inside Function.forward it is always off)
+    planar: bool = False       # depth_mode="planar" (forward only)
 
 
 class _NumbaRasterize(torch.autograd.Function):
@@ -359,7 +381,8 @@ class _NumbaRasterize(torch.autograd.Function):
                         # needs_input_grad stays True under torch.no_grad(): without the
                         # grad-mode test every no-grad render of a trainable map (keyframe
                         # renders, evaluation) wrote the backward's contribution log (~3 ms)
-                        record=cfg.grad and any(ctx.needs_input_grad))
+                        record=cfg.grad and any(ctx.needs_input_grad) and not cfg.planar,
+                        planar_depth=cfg.planar)
         cfg.n_eval = st.n_eval_fwd
         ctx.st = st
         ctx.cfg = cfg
