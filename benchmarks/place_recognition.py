@@ -130,6 +130,14 @@ def pair_metrics(M, pairs, cov, agent, C):
     }
 
 
+def query_metrics(S, C, agent, recall: float = 0.6) -> dict:
+    """Loop-closure style PR over queries (each keyframe's best other-agent match):
+    :func:`cgsim.models.place_recognition.query_precision_recall`."""
+    from cgsim.models.place_recognition import query_precision_recall
+
+    return query_precision_recall(S, C, agent, COVISIBLE, recall)
+
+
 def verification_scores(small, depth, pairs, cov, Zw, seed: int) -> dict:
     """Place recognition as the server does it: the encoding's cosine, then the geometric
     verification of server/candidates.py (SIFT, essential-matrix RANSAC, 3D-3D consensus on the
@@ -291,6 +299,7 @@ def main(argv=None) -> int:
                 kf_t[agent == g] = np.arange(int(np.sum(agent == g))) * a.kf_dt
             results[res_name]["scoring"] = {k: pair_metrics(M, pairs, cov, agent, C)
                                             for k, M in scorings(Zw, agent, kf_t, seq, a.context_weight).items()}
+            results[res_name]["query"] = query_metrics(S.astype(np.float64), C, agent)
     if a.verify:
         results["160x120"]["verification"] = verification_scores(small, depth, pairs, cov, Zw_small, a.seed)
     from cgsim.comms.messages import KeyframeEncoding
@@ -327,6 +336,11 @@ def main(argv=None) -> int:
     print(f"P@R0.6 with GT min(both directions) >= 0.3: {v['precision_at_recall_0.6_gt_min_both_directions']:.3f} "
           f"(band 0.05-0.3 left out: {v['precision_at_recall_0.6_gt_min_both_directions_without_ambiguous']:.3f}); "
           f"mean-GT with only 0.1-0.3 left out: {v['precision_at_recall_0.6_ambiguous_0.1_0.3_left_out']:.3f}")
+    q = v["query"]
+    print(f"per query (each keyframe's best other-agent match, loop-closure PR): P@R0.6 "
+          f"{q['precision_at_recall_0.6']:.3f} (threshold {q['threshold_at_recall_0.6']:.3f}), "
+          f"R@P0.95 {q['recall_at_precision_0.95']:.3f}, R@P1.0 {q['recall_at_precision_1.0']:.3f}, "
+          f"top-1 {q['top1_precision']:.3f} ({q['queries_with_a_covisible_keyframe']} of {q['queries']} queries have one)")
     print(f"scoring (160x120) {'':14} | {'P@R0.6':>6} | {'P*':>5} | {'AP':>5} | {'top-1':>5} | FPs @ R0.6 by covisibility")
     for k, m in v["scoring"].items():
         print(f"  {k:28} | {m['precision_at_recall_0.6']:6.3f} | {m['precision_at_recall_0.6_without_ambiguous']:5.3f} | "

@@ -198,3 +198,54 @@ def precision_at_recall(scores: np.ndarray, positive: np.ndarray, recall: float)
     ok = r >= recall - 1e-12
     i = int(np.argmax(np.where(ok, p, -1.0)))
     return float(p[i]), float(t[i])
+
+
+def query_precision_recall(S: np.ndarray, C: np.ndarray, group: np.ndarray, positive: float = 0.3,
+                           recall: float = 0.6) -> dict:
+    """Loop-closure style precision/recall over *queries* (the usual place-recognition PR curve,
+    e.g. Lowry et al., "Visual place recognition: a survey", 2016).
+
+    Every item i is a query whose single best match j among the items of *other* groups
+    (``group`` [N], e.g. the agent of each keyframe) is accepted when its similarity ``S[i, j]``
+    clears a threshold. Precision = accepted matches with ``C[i, j] >= positive`` / accepted;
+    recall = correct accepted matches / queries that have any item with ``C >= positive``.
+    This is what dynamic keyframing does with an incoming encoding (its best match against a
+    threshold); the pair scoring of :func:`precision_recall` instead has to find every
+    covisible pair. S, C: [N, N] similarity and ground-truth covisibility.
+
+    Returns queries, queries_with_a_covisible_keyframe, precision_at_recall_<recall> (at the
+    first threshold that reaches it; 0 if none does), threshold_at_recall_<recall>,
+    recall_at_precision_0.95, recall_at_precision_1.0 and top1_precision (all queries accepted).
+    """
+    S = np.asarray(S, dtype=np.float64)
+    C = np.asarray(C, dtype=np.float64)
+    g = np.asarray(group).ravel()
+    n = len(g)
+    if S.shape != (n, n) or C.shape != (n, n):
+        raise ValueError(f"query_precision_recall: S {S.shape} and C {C.shape} must both be [{n}, {n}]")
+    other = g[:, None] != g[None, :]
+    if not other.any():
+        raise ValueError("query_precision_recall: needs items of at least two groups")
+    S_other = np.where(other, S, -np.inf)
+    best = np.argmax(S_other, axis=1)
+    score = S_other[np.arange(n), best]
+    ok = (C[np.arange(n), best] >= positive) & np.isfinite(score)
+    has_pos = ((C >= positive) & other).any(axis=1)
+    if not has_pos.any():
+        raise ValueError("query_precision_recall: no query has a covisible item")
+    order = np.argsort(-score, kind="stable")
+    tp = np.cumsum(ok[order])
+    prec = tp / np.arange(1, n + 1)
+    rec = tp / int(has_pos.sum())
+    reach = rec >= recall
+    k = int(np.argmax(reach)) if reach.any() else n - 1
+
+    def best_recall(p_min: float) -> float:
+        sel = prec >= p_min
+        return float(rec[sel].max()) if sel.any() else 0.0
+
+    return {"queries": int(n), "queries_with_a_covisible_keyframe": int(has_pos.sum()),
+            f"precision_at_recall_{recall:g}": float(prec[k]) if reach.any() else 0.0,
+            f"threshold_at_recall_{recall:g}": float(score[order][k]),
+            "recall_at_precision_0.95": best_recall(0.95), "recall_at_precision_1.0": best_recall(1.0),
+            "top1_precision": float(ok[has_pos].mean())}

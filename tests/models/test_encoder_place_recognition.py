@@ -9,6 +9,7 @@ from cgsim.models.place_recognition import (
     covisibility_symmetric,
     precision_at_recall,
     precision_recall,
+    query_precision_recall,
     similarity_matrix,
 )
 from cgsim.types import CameraIntrinsics
@@ -108,3 +109,28 @@ def test_precision_recall_known_answer():
     np.testing.assert_allclose(p, [1.0, 1.0, 2 / 3, 0.75, 0.6])
     assert precision_at_recall(s, y, 0.6) == (1.0, 0.8)
     assert precision_at_recall(s, y, 1.0) == (0.75, 0.6)
+
+
+def test_query_precision_recall_known_answer():
+    # 5 keyframes: agent 0 = {0, 1, 2}, agent 1 = {3, 4}. Each query's best other-agent match:
+    # 0 -> 3 (0.9, covisible), 1 -> 4 (0.8, not), 2 -> 4 (0.5, covisible), 3 -> 0 (0.9, yes),
+    # 4 -> 1 (0.8, no). Queries with a covisible partner: 0, 2, 3, 4 (4 has 2); 1 has none.
+    S = np.full((5, 5), 0.0)
+    for i, j, v in ((0, 3, 0.9), (0, 4, 0.1), (1, 4, 0.8), (1, 3, 0.2), (2, 4, 0.5), (2, 3, 0.3)):
+        S[i, j] = S[j, i] = v
+    S[0, 1] = S[1, 0] = 0.99          # same agent: never a match
+    C = np.zeros((5, 5))
+    for i, j in ((0, 3), (2, 4)):
+        C[i, j] = C[j, i] = 0.5
+    C[0, 1] = C[1, 0] = 1.0
+    q = query_precision_recall(S, C, np.array([0, 0, 0, 1, 1]), positive=0.3, recall=0.5)
+    # ranked by score: q0 0.9 ok, q3 0.9 ok, q1 0.8 no, q4 0.8 no, q2 0.5 ok -> recall 2/4 at P 1.0
+    assert q["queries_with_a_covisible_keyframe"] == 4
+    assert q["precision_at_recall_0.5"] == 1.0 and q["threshold_at_recall_0.5"] == 0.9
+    assert q["recall_at_precision_1.0"] == 0.5
+    assert q["recall_at_precision_0.95"] == 0.5
+    assert q["top1_precision"] == pytest.approx(3 / 4)
+    with pytest.raises(ValueError, match="two groups"):
+        query_precision_recall(S, C, np.zeros(5))
+    with pytest.raises(ValueError, match="must both be"):
+        query_precision_recall(S[:4], C, np.array([0, 0, 0, 1, 1]))
