@@ -88,6 +88,15 @@ class TrackingConfig:
     """Gauss-Newton: drop template pixels whose 3x3 rendered-depth neighbourhood spreads by more
     than this (relative): occlusion boundaries, where the expected depth mixes surfaces (ours;
     0 = keep)."""
+    gn_edge_test: str = "spread"
+    """Gauss-Newton: how ``gn_depth_edge`` finds occlusion boundaries (ours). ``"spread"``: the 3x3
+    depth range (and a 10 % spread of the four children of a pyramid pixel). That also drops
+    every slanted surface whose depth changes by more than 5 % per pixel: a floor seen at a
+    grazing angle, most of the hall's floor, which is what constrains forward translation.
+    ``"planar"``: the inverse depth of a plane is linear in the pixel coordinates, so a pixel is
+    dropped where the second difference of 1/z along the row or the column exceeds
+    ``gn_depth_edge`` x its 1/z (a jump between surfaces), and a pyramid pixel where its four
+    children's 1/z are not co-planar (|w00 + w11 - w01 - w10| > ``gn_depth_edge`` x w)."""
     gn_refine_iterations: int = 4
     """Gauss-Newton: iterations of each re-render pass (``gn_renders`` > 1) (ours)."""
     gn_damping: float = 1e-4
@@ -163,6 +172,14 @@ class TrackingConfig:
     depth. Off by default: the keyframe measurement confounds the bias with the map's scale error
     (hall fast-straight, oracle depth: tracked/true step 0.898 -> 0.915 only); ``low_alpha_depth``
     removes the bias at the source instead."""
+
+    gn_planar_depth: bool = False
+    """Gauss-Newton: back-project the template with the *planar* rendered depth (each flat
+    Gaussian contributes the depth of its own plane along the pixel's ray,
+    ``render(..., depth_mode="planar")``) instead of the expected centre depth, which is biased
+    short on slanted surfaces (3 % at 1-6 m, 8 % at 10-18 m on a synthetic grazing floor;
+    planar: exact) and scales the tracked translation with it (ours; numba backend only, the
+    others keep the expected depth)."""
 
     gn_huber_delta: float = 0.1
     """Gauss-Newton: Huber threshold on the photometric residual (intensity in [0, 1]) (ours)."""
@@ -301,6 +318,14 @@ class MappingConfig:
     (coarse-to-fine) (ours)."""
     coarse_min_width: int = 64
     """No coarse steps when the coarse image would be narrower than this [px] (ours)."""
+    planar_depth: bool = False
+    """Render the map's *planar* depth (``render(..., depth_mode="planar")``, see
+    ``tracking.gn_planar_depth``) wherever the mapper and the keyframe selection read rendered
+    depth without a gradient: the depth-scale alignment of a new keyframe, the seeding test
+    "is the keyframe's depth in front of the map", the rendered-depth bias and the keyframe
+    covisibility. The expected depth is biased short on slanted surfaces, so the alignment
+    scaled new keyframes down towards it (ours; numba backend only)."""
+
     align_depth_scale: bool = True
     """Scale each new keyframe's depth estimate by the median ratio rendered/estimated depth over
     its opaque pixels before seeding Gaussians (ours, beyond the paper: removes the metric MDE's
@@ -588,6 +613,7 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
 
 _CHOICES = {
     ("TrackingConfig", "method"): ("gauss_newton", "adam"),
+    ("TrackingConfig", "gn_edge_test"): ("spread", "planar"),
     ("MotionPriorConfig", "kind"): ("imu", "constant_velocity", "constant-velocity"),
     ("MotionPriorConfig", "gravity_init"): ("accel_mean", "tracked", "known"),
 }

@@ -205,9 +205,13 @@ class Mapper:
                       intr.height, backend=self.backend, **kw)
 
     def render(self, T_world_cam):
-        """Render the current map (no grad) -> RenderOutput."""
+        """Render the current map (no grad) -> RenderOutput; its depth is the planar depth with
+        ``mapping.planar_depth``."""
+        from .tracker import planar_depth_available
+
+        kw = {"depth_mode": "planar"} if self.cfg.planar_depth and planar_depth_available(self.backend, self.gmap) else {}
         with torch.no_grad():
-            return self._render(T_world_cam)
+            return self._render(T_world_cam, **kw)
 
     def _ensure_optimizer(self):
         from cgsim.splat.densify import DensifyStats

@@ -104,6 +104,31 @@ def _render(gmap, T_world_cam, intr: CameraIntrinsics, backend: str, **kw):
                   backend=backend, **kw)
 
 
+def planar_neighbourhood(depth: np.ndarray, valid: np.ndarray, tol: float) -> np.ndarray:
+    """[H, W] bool: the pixel and its 4-neighbours are valid and the inverse depth w = 1/z is
+    locally linear, |w[u-1] - 2 w[u] + w[u+1]| <= tol * w[u] along the row and the column.
+
+    The inverse depth of a plane is linear in the pixel coordinates, so this keeps slanted
+    surfaces however steeply their depth changes and drops depth jumps (occlusion boundaries).
+    Border pixels are dropped."""
+    d = np.asarray(depth, dtype=np.float64)
+    ok = np.asarray(valid, dtype=bool) & np.isfinite(d) & (d > 0)
+    w = np.where(ok, 1.0 / np.where(ok, d, 1.0), np.nan)
+    out = np.zeros_like(ok)
+    c = w[1:-1, 1:-1]
+    du = np.abs(w[1:-1, :-2] - 2.0 * c + w[1:-1, 2:])
+    dv = np.abs(w[:-2, 1:-1] - 2.0 * c + w[2:, 1:-1])
+    with np.errstate(invalid="ignore"):
+        inner = (du <= tol * c) & (dv <= tol * c)     # NaN (an invalid neighbour) compares False
+    out[1:-1, 1:-1] = inner & ok[1:-1, 1:-1]
+    return out
+
+
+def planar_depth_available(backend: str, gmap) -> bool:
+    """Whether ``render(..., depth_mode="planar")`` runs for this backend and map (numba, CPU)."""
+    return backend == "numba" or (backend == "auto" and gmap.means.device.type == "cpu")
+
+
 def radius2_map(intr: CameraIntrinsics, width: int | None = None, height: int | None = None) -> np.ndarray:
     """[H, W] float32 squared radius from the principal point, 1 at the farthest image corner
     (the vignetting model's r^2); ``width``/``height`` other than the intrinsics' rescale them."""
@@ -370,8 +395,9 @@ class Tracker:
     def _template(self, gmap, T_cw: np.ndarray, intr: CameraIntrinsics):
         """Render the model at ``T_cw`` once -> (gray [h, w] f32, depth, valid mask)."""
         cfg = self.cfg
+        kw = {"depth_mode": "planar"} if cfg.gn_planar_depth and planar_depth_available(self.backend, gmap) else {}
         with torch.no_grad():
-            out = _render(gmap, se3_inverse(T_cw), intr, self.backend)
+            out = _render(gmap, se3_inverse(T_cw), intr, self.backend, **kw)
         op = out.opacity.numpy()
         dep = out.depth.numpy()
         if cfg.low_alpha_depth:
@@ -385,18 +411,23 @@ class Tracker:
             # empty space and, warped from a template rendered at the wrong pose, biases the pose
             import cv2
 
-            k = np.ones((3, 3), np.uint8)
-            d = np.where(m, dep, 0).astype(np.float32)
-            dmax = cv2.dilate(d, k)
-            dmin = cv2.erode(np.where(m, dep, np.inf).astype(np.float32), k)
-            with np.errstate(over="ignore", invalid="ignore"):
-                m &= dmax <= (1.0 + cfg.gn_depth_edge) * dmin
+            if cfg.gn_edge_test == "planar":
+                m &= planar_neighbourhood(dep, m, cfg.gn_depth_edge)
+            else:
+                k = np.ones((3, 3), np.uint8)
+                d = np.where(m, dep, 0).astype(np.float32)
+                dmax = cv2.dilate(d, k)
+                dmin = cv2.erode(np.where(m, dep, np.inf).astype(np.float32), k)
+                with np.errstate(over="ignore", invalid="ignore"):
+                    m &= dmax <= (1.0 + cfg.gn_depth_edge) * dmin
         return gray, dep, m
 
     @staticmethod
-    def _pool_template(gray, dep, m):
+    def _pool_template(gray, dep, m, coplanar: float = 0.0):
         """2x2 pyramid step of a rendered template: area-averaged intensity and depth; a coarse
-        pixel is valid only if its 4 children are and they lie on one surface (depth spread < 10 %)."""
+        pixel is valid only if its 4 children are and they lie on one surface: depth spread
+        < 10 %, or with ``coplanar`` > 0 (``gn_edge_test="planar"``) inverse depths on one
+        plane, |w00 + w11 - w01 - w10| <= coplanar x mean w."""
         h, w = gray.shape[0] // 2 * 2, gray.shape[1] // 2 * 2
 
         def blocks(a):
@@ -404,9 +435,20 @@ class Tracker:
 
         gb, db, mb = blocks(gray), blocks(dep), blocks(m)
         ok = mb.all(-1)
+        if coplanar > 0:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                iw = 1.0 / np.maximum(db, 1e-6)
+            ok &= np.abs(iw[..., 0] + iw[..., 3] - iw[..., 1] - iw[..., 2]) <= coplanar * iw.mean(-1)
+            # the area-averaged depth of a slanted block is not its centre's: average 1/z (exact
+            # at the block centre on a plane) instead
+            return gb.mean(-1).astype(np.float32), (1.0 / iw.mean(-1)).astype(np.float32), ok
         dmin, dmax = db.min(-1), db.max(-1)
         ok &= dmax < 1.1 * np.maximum(dmin, 1e-6)
         return gb.mean(-1).astype(np.float32), db.mean(-1).astype(np.float32), ok
+
+    def _coplanar_tol(self) -> float:
+        c = self.cfg
+        return float(c.gn_depth_edge) if c.gn_edge_test == "planar" and c.gn_depth_edge > 0 else 0.0
 
     def _prior_weights(self) -> np.ndarray | None:
         """diag(W) of the prior pose term [6] (rho, phi) in 1/m^2, 1/rad^2; None when disabled."""
@@ -463,7 +505,7 @@ class Tracker:
             T_cw_t = T_cw.copy()
             pyr = [tmpl]
             for _ in range(1, n_levels):
-                pyr.append(self._pool_template(*pyr[-1]))
+                pyr.append(self._pool_template(*pyr[-1], coplanar=self._coplanar_tol()))
             # a re-render pass refines on the finest level only
             levels = list(reversed(range(n_levels))) if pass_ == 0 else [0]
             for level in levels:

@@ -156,3 +156,89 @@ def test_gauss_newton_reports_map_coverage(scene):
     part = trk.track(sparse, rgb, T_A).coverage
     assert 0.5 < full <= 1.0, full
     assert 0.2 * full < part < 0.75 * full, (part, full)
+
+
+# ---------------------------------------------------------------- slanted surfaces (session 5)
+
+def _grazing_floor(spacing=0.06, height=1.5, seed=0):
+    """Opaque flat splats on the floor y = ``height`` (camera y down), textured."""
+    rng = np.random.default_rng(seed)
+    xs, zs = np.meshgrid(np.arange(-4, 4, spacing), np.arange(0.5, 14, spacing))
+    n = xs.size
+    P = np.stack([xs.ravel() + rng.uniform(-spacing / 3, spacing / 3, n), np.full(n, height),
+                  zs.ravel() + rng.uniform(-spacing / 3, spacing / 3, n)], 1)
+    col = np.clip(0.5 + 0.3 * np.sin(P @ rng.normal(0, 2.5, (3, 3))), 0.02, 0.98)
+    s = 0.75 * spacing
+    return GaussianMap(torch.tensor(P, dtype=torch.float32), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                       torch.tensor(np.log([[s, 0.2 * s, s]]), dtype=torch.float32).repeat(n, 1),
+                       torch.full((n,), 3.0), torch.tensor(col, dtype=torch.float32))
+
+
+def test_planar_neighbourhood_keeps_slanted_planes_and_drops_depth_jumps():
+    from agents.tracker import planar_neighbourhood
+
+    K = CameraIntrinsics.from_fov(40, 30, 60.0).K
+    v, u = np.mgrid[0:30, 0:40].astype(np.float64)
+    # a floor 1.5 m below the camera: depth 1.5 fy / (v - cy) changes by up to 60 % per pixel
+    floor = np.where(v > K[1, 2] + 2, 1.5 * K[1, 1] / np.maximum(v - K[1, 2], 1e-9), 0.0)
+    ok = planar_neighbourhood(floor, floor > 0, 0.05)
+    inner = (floor > 0)
+    inner[:, [0, -1]] = False
+    inner[-1] = False
+    inner[:int(K[1, 2]) + 4] = False          # the first floor rows have an invalid neighbour above
+    assert ok[inner].all()
+    # the old spread test drops most of it
+    import cv2
+    d = floor.astype(np.float32)
+    spread_ok = cv2.dilate(d, np.ones((3, 3), np.uint8)) <= 1.05 * cv2.erode(np.where(d > 0, d, 1e9).astype(np.float32),
+                                                                              np.ones((3, 3), np.uint8))
+    assert spread_ok[inner].mean() < 0.5
+    # a wall 2 m away with a box 1 m away in front of its left half: the jump column is dropped
+    step = np.where(u < 20, 1.0, 2.0)
+    ok = planar_neighbourhood(step, np.ones_like(step, bool), 0.05)
+    assert not ok[5:-5, 19].any() and not ok[5:-5, 20].any()
+    assert ok[5:-5, 5:17].all() and ok[5:-5, 23:35].all()
+    # invalid pixels and their neighbours are dropped
+    valid = np.ones_like(step, bool)
+    valid[10, 10] = False
+    ok = planar_neighbourhood(np.full((30, 40), 2.0), valid, 0.05)
+    assert not ok[10, 10] and not ok[9, 10] and not ok[10, 11] and ok[12, 12]
+
+
+def test_planar_template_depth_on_a_grazing_floor():
+    """The tracker's template with ``gn_planar_depth``: the analytic floor depth, where the
+    expected depth is short; with ``gn_edge_test="planar"`` most of the floor stays in."""
+    intr = CameraIntrinsics.from_fov(80, 60, 60.0)
+    g = _grazing_floor()
+    T_cw = np.eye(4)
+    v = np.arange(intr.height, dtype=np.float64)[:, None] * np.ones((1, intr.width))
+    zt = np.where(v > intr.cy + 0.5, 1.5 * intr.fy / np.maximum(v - intr.cy, 1e-9), 0.0)
+    res = {}
+    for planar in (False, True):
+        for test in ("spread", "planar"):
+            trk = Tracker(TrackingConfig(gn_planar_depth=planar, gn_edge_test=test), intr)
+            res[planar, test] = trk._template(g, T_cw, intr)
+    _, dep_e, m_e = res[False, "planar"]
+    _, dep_p, m_p = res[True, "planar"]
+    m = m_p & m_e & (zt > 0) & (zt < 10)
+    assert m.sum() > 0.3 * (zt > 0).sum()
+    assert np.median(dep_p[m] / zt[m]) == pytest.approx(1.0, abs=2e-3)
+    assert np.median(dep_e[m] / zt[m]) < 0.985
+    # the spread test keeps a small part of the floor, the planar test most of it
+    assert res[False, "spread"][2].sum() < 0.5 * m_e.sum()
+
+
+def test_coplanar_pyramid_pooling_averages_inverse_depth():
+    intr = CameraIntrinsics.from_fov(40, 30, 60.0)
+    v = np.arange(30, dtype=np.float64)[:, None] * np.ones((1, 40))
+    floor = np.where(v > intr.cy + 2, 1.5 * intr.fy / np.maximum(v - intr.cy, 1e-9), 0.0).astype(np.float32)
+    gray = np.zeros_like(floor)
+    m = floor > 0
+    _, d2, ok = Tracker._pool_template(gray, floor, m, coplanar=0.05)
+    _, d2_old, ok_old = Tracker._pool_template(gray, floor, m)
+    # the coarse pixel centre (2y + 0.5) on the floor: its exact depth is the mean of 1/z
+    vc = 2 * np.arange(15)[:, None] + 0.5
+    exact = np.where(vc > intr.cy, 1.5 * intr.fy / np.maximum(vc - intr.cy, 1e-9), 0.0) * np.ones((1, 20))
+    sel = ok & (exact > 0)
+    assert sel.sum() > ok_old.sum()
+    np.testing.assert_allclose(d2[sel], exact[sel], rtol=1e-4)
