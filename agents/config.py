@@ -228,6 +228,12 @@ class MappingConfig:
     lambda_depth: float = 0.05
     """Weight of the Pearson depth term (paper: lambda_D = 0.05)."""
 
+    lambda_depth_metric: float = 0.1
+    """Weight of a *metric* depth term, the masked mean |log D_render - log D_keyframe| (ours;
+    0 = off, the paper's Pearson term alone). The Pearson term is blind to the depth's scale,
+    so once the Gaussians are seeded nothing in the window optimisation holds the map's
+    metric scale; this term anchors it to the (aligned) keyframe depths."""
+
     lr_cam_translation: float = 0.001
     """Learning rate of keyframe translations in local BA (paper: camera t LR 0.001)."""
 

@@ -331,6 +331,11 @@ class Mapper:
         if c.lambda_depth > 0:
             m = (d > 0) & (out.opacity.detach() > 0.5)
             loss = loss + c.lambda_depth * pearson_depth_loss(d, out.depth, m)
+        if c.lambda_depth_metric > 0:
+            m = (d > 0) & (out.opacity.detach() > 0.5)
+            if bool(m.any()):
+                r = torch.log(out.depth[m].clamp_min(1e-3)) - torch.log(d[m])
+                loss = loss + c.lambda_depth_metric * r.abs().mean()
         return loss
 
     def _view_grad_norm(self, T_world_cam: np.ndarray, intr: CameraIntrinsics | None = None) -> torch.Tensor:

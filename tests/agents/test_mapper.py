@@ -45,3 +45,41 @@ def test_mapping_reduces_photometric_loss_and_seeds_only_new_regions():
     assert np.all(np.isfinite(m.gmap.means.detach().numpy()))
     # local BA keeps the oldest keyframe of the window fixed
     np.testing.assert_array_equal(m.keyframes[0].T_world_cam, np.eye(4))
+
+
+def test_metric_depth_term_is_the_mean_log_depth_error_and_pulls_towards_the_keyframe_depth():
+    """``lambda_depth_metric``: the loss grows by exactly lambda * mean |log D_render - log D_kf| on
+    the opaque pixels; and unlike the scale-blind Pearson term it pulls a map whose depth
+    disagrees with the keyframe's back towards it."""
+    from types import SimpleNamespace
+
+    torch.set_flush_denormal(True)
+    g = textured_room()
+    kf = _views(g, [np.eye(4)])[0]
+    cfg0 = MappingConfig(lambda_depth_metric=0.0)
+    cfg1 = MappingConfig(lambda_depth_metric=0.1)
+    m0, m1 = Mapper(cfg0, INTR, seed=0), Mapper(cfg1, INTR, seed=0)
+    obs, d = kf.targets(1)
+    # a render whose depth is 10 % long everywhere it is opaque
+    out = SimpleNamespace(color=obs.clone(), depth=d * 1.1, opacity=(d > 0).float())
+    extra = float(m1._loss(out, kf) - m0._loss(out, kf))
+    assert abs(extra - 0.1 * np.log(1.1)) < 1e-6
+    # the Pearson term alone does not see a global scale at all
+    assert abs(float(m0._loss(out, kf)) - float(m0._loss(SimpleNamespace(color=obs.clone(), depth=d.clone(),
+                                                                          opacity=out.opacity), kf))) < 1e-4
+    # a map seeded from depth 10 % too long (short), judged against the true keyframe depth: the
+    # metric term's gradient moves the Gaussians towards (away from) the camera; +z gradient means
+    # gradient descent lowers z
+
+    def z_grad(scale):
+        m = Mapper(MappingConfig(lambda_depth_metric=0.1, lambda_color=0.0, lambda_ssim=0.0, lambda_depth=0.0),
+                   INTR, seed=0)
+        m.add_keyframe(Keyframe(0, 0.0, np.eye(4), kf.rgb, kf.depth * scale), optimize=False)
+        gm = m.gmap.requires_grad_(True)
+        r = render(gm, np.eye(4), INTR.K, INTR.width, INTR.height)
+        m._loss(r, kf).backward()
+        return gm.means.grad[:, 2].numpy()
+
+    g_long, g_short = z_grad(1.1), z_grad(0.9)
+    assert g_long.sum() > 0 and np.mean(g_long > 0) > 0.6
+    assert g_short.sum() < 0 and np.mean(g_short < 0) > 0.6
