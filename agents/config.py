@@ -10,6 +10,7 @@ dotted path of the field, e.g. ``tracking.iterations``.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -662,6 +663,10 @@ def _validate(obj: Any, prefix: str) -> None:
             raise ConfigError(f"{prefix}window_size: must be >= 1, got {obj.window_size}")
         if obj.coarse_factor < 1:
             raise ConfigError(f"{prefix}coarse_factor: must be >= 1, got {obj.coarse_factor}")
+        for name in ("lambda_color", "lambda_ssim", "lambda_depth", "lambda_depth_metric"):
+            v = getattr(obj, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{prefix}{name}: must be a finite number >= 0, got {v!r}")
     if isinstance(obj, TrackingConfig):
         if obj.downscale < 1:
             raise ConfigError(f"{prefix}downscale: must be >= 1, got {obj.downscale}")

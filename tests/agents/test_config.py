@@ -12,6 +12,8 @@ def test_defaults_follow_the_paper_table():
     assert (m.densify_interval, m.prune_interval, m.max_steps) == (40, 50, 30000)
     assert (k.covisibility_threshold, k.min_interval, k.max_interval) == (0.9, 2, 5)
     assert (t.lambda_depth, t.opacity_threshold) == (0.001, 0.99)
+    # ours, beyond the table: the metric depth term in mapping (docs/slam.md, session 5)
+    assert m.lambda_depth_metric == 0.1
 
 
 def test_round_trip_dict_and_yaml(tmp_path):
@@ -33,6 +35,9 @@ def test_round_trip_dict_and_yaml(tmp_path):
     ({"motion_prior": {"bias_gyro": [0, 0]}}, "motion_prior.bias_gyro"),
     ({"keyframe": {"min_interval": 6, "max_interval": 5}}, "max_interval"),
     ({"mapping": 3}, "mapping"),
+    ({"mapping": {"lambda_depth_metric": -0.1}}, "mapping.lambda_depth_metric"),
+    ({"mapping": {"lambda_depth": float("nan")}}, "mapping.lambda_depth"),
+    ({"tracking": {"gn_edge_test": "sobel"}}, "tracking.gn_edge_test"),
 ])
 def test_bad_fields_are_named(d, where):
     with pytest.raises(ConfigError, match=where.replace(".", r"\.")):
