@@ -95,9 +95,11 @@ class TrackingConfig:
     every slanted surface whose depth changes by more than 5 % per pixel: a floor seen at a
     grazing angle, most of the hall's floor, which is what constrains forward translation.
     ``"planar"``: the inverse depth of a plane is linear in the pixel coordinates, so a pixel is
-    dropped where the second difference of 1/z along the row or the column exceeds
-    ``gn_depth_edge`` x its 1/z (a jump between surfaces), and a pyramid pixel where its four
-    children's 1/z are not co-planar (|w00 + w11 - w01 - w10| > ``gn_depth_edge`` x w)."""
+    dropped where a plane fitted to 1/z over its 5x5 window leaves an rms residual above
+    ``gn_depth_edge`` x its 1/z (a depth jump within 2 px; ``tracker.planar_neighbourhood``),
+    and a pyramid pixel where its four children's 1/z are not co-planar
+    (|w00 + w11 - w01 - w10| > ``gn_depth_edge`` x w). Limit: an occlusion edge that large
+    splats blend over several pixels looks like a steep plane and stays in."""
     gn_refine_iterations: int = 4
     """Gauss-Newton: iterations of each re-render pass (``gn_renders`` > 1) (ours)."""
     gn_damping: float = 1e-4

@@ -242,7 +242,7 @@ class Mapper:
             out = self.render(kf.T_world_cam)
             op = out.opacity.cpu().numpy()
             dr = out.depth.cpu().numpy()
-            if c.low_alpha_depth:
+            if c.low_alpha_depth and not c.planar_depth:   # they remove the same bias; no stacking
                 dr = low_alpha_depth(self.gmap, kf.T_world_cam, self.intr, self.backend, dr)
             if c.align_depth_scale:
                 self._align_depth(kf, op, dr)
@@ -309,7 +309,7 @@ class Mapper:
         """Record the rendered-depth bias median(rendered / keyframe depth) at a keyframe's own
         pose after its mapping (used by the depth scale alignment)."""
         c = self.cfg
-        if c.low_alpha_depth and len(self.gmap):
+        if c.low_alpha_depth and not c.planar_depth and len(self.gmap):
             depth_r = low_alpha_depth(self.gmap, kf.T_world_cam, self.intr, self.backend, depth_r)
         m = (opacity > c.add_opacity_threshold) & (kf.depth > 0) & (depth_r > 0)
         if m.sum() < c.align_min_fraction * m.size:

@@ -104,23 +104,41 @@ def _render(gmap, T_world_cam, intr: CameraIntrinsics, backend: str, **kw):
                   backend=backend, **kw)
 
 
-def planar_neighbourhood(depth: np.ndarray, valid: np.ndarray, tol: float) -> np.ndarray:
-    """[H, W] bool: the pixel and its 4-neighbours are valid and the inverse depth w = 1/z is
-    locally linear, |w[u-1] - 2 w[u] + w[u+1]| <= tol * w[u] along the row and the column.
+def planar_neighbourhood(depth: np.ndarray, valid: np.ndarray, tol: float, radius: int = 2) -> np.ndarray:
+    """[H, W] bool: every pixel of the (2 radius + 1)^2 window is valid and the inverse depth
+    w = 1/z is linear over it: the rms residual of a least-squares plane w ~ a + b x + c y over
+    the window is <= tol * w at the centre.
 
     The inverse depth of a plane is linear in the pixel coordinates, so this keeps slanted
-    surfaces however steeply their depth changes and drops depth jumps (occlusion boundaries).
-    Border pixels are dropped."""
+    surfaces however steeply their depth changes (a floor at a grazing angle), and drops pixels
+    within ``radius`` of a hard depth jump. Limit: a rendered occlusion edge blended by large
+    splats over several pixels is a ramp nearly linear in 1/z, which depth alone cannot tell
+    from a steep slanted plane, so its mixed pixels are kept (the "spread" test drops them; a
+    per-pixel depth variance from the rasterizer would separate the two). Border pixels are
+    dropped. The fit uses box sums (cv2), ~1 ms at 160x120."""
+    import cv2
+
     d = np.asarray(depth, dtype=np.float64)
     ok = np.asarray(valid, dtype=bool) & np.isfinite(d) & (d > 0)
-    w = np.where(ok, 1.0 / np.where(ok, d, 1.0), np.nan)
-    out = np.zeros_like(ok)
-    c = w[1:-1, 1:-1]
-    du = np.abs(w[1:-1, :-2] - 2.0 * c + w[1:-1, 2:])
-    dv = np.abs(w[:-2, 1:-1] - 2.0 * c + w[2:, 1:-1])
-    with np.errstate(invalid="ignore"):
-        inner = (du <= tol * c) & (dv <= tol * c)     # NaN (an invalid neighbour) compares False
-    out[1:-1, 1:-1] = inner & ok[1:-1, 1:-1]
+    w = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0)
+    k = 2 * int(radius) + 1
+    n = float(k * k)
+    off = np.arange(k, dtype=np.float64) - radius
+    ones = np.ones(k)
+    sxx = float(k * (off ** 2).sum())            # sum of x^2 over the window (= sum of y^2)
+
+    def corr(img, kx, ky):
+        return cv2.sepFilter2D(img, cv2.CV_64F, kx, ky, borderType=cv2.BORDER_CONSTANT)
+
+    cnt = corr(ok.astype(np.float64), ones, ones)
+    s0 = corr(w, ones, ones)
+    sx = corr(w, off, ones)
+    sy = corr(w, ones, off)
+    s2 = corr(w * w, ones, ones)
+    resid = np.maximum(s2 - s0 * s0 / n - sx * sx / sxx - sy * sy / sxx, 0.0)
+    rms = np.sqrt(resid / n)
+    out = ok & (cnt > n - 0.5) & (rms <= tol * w)
+    out[:radius], out[-radius:], out[:, :radius], out[:, -radius:] = False, False, False, False
     return out
 
 
@@ -400,7 +418,7 @@ class Tracker:
             out = _render(gmap, se3_inverse(T_cw), intr, self.backend, **kw)
         op = out.opacity.numpy()
         dep = out.depth.numpy()
-        if cfg.low_alpha_depth:
+        if cfg.low_alpha_depth and not kw:     # planar depth removes the same bias; they do not stack
             from .mapper import low_alpha_depth
 
             dep = low_alpha_depth(gmap, se3_inverse(T_cw), intr, self.backend, dep)
@@ -413,6 +431,8 @@ class Tracker:
 
             if cfg.gn_edge_test == "planar":
                 m &= planar_neighbourhood(dep, m, cfg.gn_depth_edge)
+            elif cfg.gn_edge_test != "spread":
+                raise ValueError(f"tracking.gn_edge_test must be 'spread' or 'planar', got {cfg.gn_edge_test!r}")
             else:
                 k = np.ones((3, 3), np.uint8)
                 d = np.where(m, dep, 0).astype(np.float32)

@@ -206,16 +206,20 @@ def query_precision_recall(S: np.ndarray, C: np.ndarray, group: np.ndarray, posi
     e.g. Lowry et al., "Visual place recognition: a survey", 2016).
 
     Every item i is a query whose single best match j among the items of *other* groups
-    (``group`` [N], e.g. the agent of each keyframe) is accepted when its similarity ``S[i, j]``
-    clears a threshold. Precision = accepted matches with ``C[i, j] >= positive`` / accepted;
-    recall = correct accepted matches / queries that have any item with ``C >= positive``.
-    This is what dynamic keyframing does with an incoming encoding (its best match against a
-    threshold); the pair scoring of :func:`precision_recall` instead has to find every
-    covisible pair. S, C: [N, N] similarity and ground-truth covisibility.
+    (``group`` [N], e.g. the agent of each keyframe; ties go to the lowest index) is accepted
+    when its similarity ``S[i, j]`` clears a threshold. Precision = accepted matches with
+    ``C[i, j] >= positive`` / accepted; recall = correct accepted matches / queries that have
+    any item with ``C >= positive``. This is what dynamic keyframing does with an incoming
+    encoding (its best match against a threshold); the pair scoring of :func:`precision_recall`
+    instead has to find every covisible pair. S, C: [N, N] similarity and ground-truth
+    covisibility. Queries with equal scores are accepted together (one point per distinct
+    score), as in :func:`precision_recall`.
 
-    Returns queries, queries_with_a_covisible_keyframe, precision_at_recall_<recall> (at the
-    first threshold that reaches it; 0 if none does), threshold_at_recall_<recall>,
-    recall_at_precision_0.95, recall_at_precision_1.0 and top1_precision (all queries accepted).
+    Returns queries, queries_with_a_covisible_keyframe, precision_at_recall_<recall> (the best
+    precision at a recall >= it, as :func:`precision_at_recall`; 0 if no threshold reaches it),
+    threshold_at_recall_<recall> (None then), recall_at_precision_0.95,
+    recall_at_precision_1.0 and top1_precision (= recall@1: the fraction of the queries with a
+    covisible item whose best match is covisible).
     """
     S = np.asarray(S, dtype=np.float64)
     C = np.asarray(C, dtype=np.float64)
@@ -234,18 +238,21 @@ def query_precision_recall(S: np.ndarray, C: np.ndarray, group: np.ndarray, posi
     if not has_pos.any():
         raise ValueError("query_precision_recall: no query has a covisible item")
     order = np.argsort(-score, kind="stable")
-    tp = np.cumsum(ok[order])
-    prec = tp / np.arange(1, n + 1)
+    sc, y = score[order], ok[order]
+    last = np.r_[np.nonzero(np.diff(sc))[0], n - 1]     # last query of each distinct score
+    tp = np.cumsum(y)[last]
+    prec = tp / (last + 1.0)
     rec = tp / int(has_pos.sum())
-    reach = rec >= recall
-    k = int(np.argmax(reach)) if reach.any() else n - 1
+    thr = sc[last]
+    reach = rec >= recall - 1e-12
+    k = int(np.argmax(np.where(reach, prec, -1.0))) if reach.any() else None
 
     def best_recall(p_min: float) -> float:
         sel = prec >= p_min
         return float(rec[sel].max()) if sel.any() else 0.0
 
     return {"queries": int(n), "queries_with_a_covisible_keyframe": int(has_pos.sum()),
-            f"precision_at_recall_{recall:g}": float(prec[k]) if reach.any() else 0.0,
-            f"threshold_at_recall_{recall:g}": float(score[order][k]),
+            f"precision_at_recall_{recall:g}": float(prec[k]) if k is not None else 0.0,
+            f"threshold_at_recall_{recall:g}": float(thr[k]) if k is not None and np.isfinite(thr[k]) else None,
             "recall_at_precision_0.95": best_recall(0.95), "recall_at_precision_1.0": best_recall(1.0),
             "top1_precision": float(ok[has_pos].mean())}

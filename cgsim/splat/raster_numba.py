@@ -955,6 +955,7 @@ class ForwardState:
     log_code: np.ndarray | None = None
     log_G: np.ndarray | None = None
     pair_end: np.ndarray | None = None
+    planar_depth: bool = False             # depth_acc holds plane depths: not differentiable
 
 
 def fov_limits(fx, fy, cx, cy, width, height) -> np.ndarray:
@@ -991,6 +992,8 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     """
     if planar_depth and record:
         raise ValueError("forward: planar_depth renders are not differentiable; pass record=False")
+    if planar_depth and not (flat_max > 0 and reach >= 0 and math.isfinite(flat_max) and math.isfinite(reach)):
+        raise ValueError(f"forward: planar depth needs flat_max > 0 and reach >= 0, got {flat_max!r}, {reach!r}")
     kern = _apply_threads()
     means, quats, log_scales, logits, colors = (_c(x) for x in (means, quats, log_scales,
                                                                  logits, colors))
@@ -1050,6 +1053,7 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
                       color, depth_acc, opacity, T_final, last, tile_jmax, int(n_eval.sum()))
     if record:
         st.log_start, st.log_code, st.log_G, st.pair_end = log_start, log_code, log_G, pair_end
+    st.planar_depth = bool(planar_depth)
     weakref.finalize(st, _unlease, ls)
     return st
 
@@ -1075,6 +1079,8 @@ def backward(st: ForwardState, g_color, g_depth_acc, g_opacity, pose_only=False,
     ``replay`` uses the forward's contribution log when it has one (the fast path); False
     re-evaluates every contribution (the reference walk, same result to rounding).
     """
+    if st.planar_depth:
+        raise ValueError("backward: this forward rendered planar depth, which is not differentiable")
     kern = _apply_threads()
     g_color, g_depth_acc, g_opacity = (_c(x) for x in (g_color, g_depth_acc, g_opacity))
     n = st.means.shape[0]

@@ -83,3 +83,19 @@ def test_metric_depth_term_is_the_mean_log_depth_error_and_pulls_towards_the_key
     g_long, g_short = z_grad(1.1), z_grad(0.9)
     assert g_long.sum() > 0 and np.mean(g_long > 0) > 0.6
     assert g_short.sum() < 0 and np.mean(g_short < 0) > 0.6
+
+
+def test_planar_depth_option_switches_the_mappers_depth_reads():
+    """``mapping.planar_depth``: Mapper.render (alignment, seeding test, keyframe covisibility)
+    returns the rasterizer's planar depth; colour and opacity are the usual render."""
+    from test_tracker import _grazing_floor
+
+    g = _grazing_floor()
+    T = np.eye(4)
+    m_e, m_p = Mapper(MappingConfig(), INTR, seed=0), Mapper(MappingConfig(planar_depth=True), INTR, seed=0)
+    m_e.gmap = m_p.gmap = g
+    with torch.no_grad():
+        ref = render(g, T, INTR.K, INTR.width, INTR.height, depth_mode="planar")
+    e, p = m_e.render(T), m_p.render(T)
+    assert torch.equal(p.depth, ref.depth) and torch.equal(p.color, e.color)
+    assert not torch.equal(p.depth, e.depth)

@@ -182,10 +182,10 @@ def test_planar_neighbourhood_keeps_slanted_planes_and_drops_depth_jumps():
     # a floor 1.5 m below the camera: depth 1.5 fy / (v - cy) changes by up to 60 % per pixel
     floor = np.where(v > K[1, 2] + 2, 1.5 * K[1, 1] / np.maximum(v - K[1, 2], 1e-9), 0.0)
     ok = planar_neighbourhood(floor, floor > 0, 0.05)
-    inner = (floor > 0)
-    inner[:, [0, -1]] = False
-    inner[-1] = False
-    inner[:int(K[1, 2]) + 4] = False          # the first floor rows have an invalid neighbour above
+    inner = floor > 0
+    inner[:, :2] = inner[:, -2:] = False
+    inner[-2:] = False
+    inner[:int(K[1, 2]) + 5] = False          # the first floor rows have invalid rows in their window
     assert ok[inner].all()
     # the old spread test drops most of it
     import cv2
@@ -193,16 +193,24 @@ def test_planar_neighbourhood_keeps_slanted_planes_and_drops_depth_jumps():
     spread_ok = cv2.dilate(d, np.ones((3, 3), np.uint8)) <= 1.05 * cv2.erode(np.where(d > 0, d, 1e9).astype(np.float32),
                                                                               np.ones((3, 3), np.uint8))
     assert spread_ok[inner].mean() < 0.5
-    # a wall 2 m away with a box 1 m away in front of its left half: the jump column is dropped
+    # a box 1 m away in front of the left half of a wall 2 m away: pixels within 2 px of the
+    # jump are dropped, both sides' planes kept
     step = np.where(u < 20, 1.0, 2.0)
     ok = planar_neighbourhood(step, np.ones_like(step, bool), 0.05)
-    assert not ok[5:-5, 19].any() and not ok[5:-5, 20].any()
-    assert ok[5:-5, 5:17].all() and ok[5:-5, 23:35].all()
-    # invalid pixels and their neighbours are dropped
+    assert not ok[5:-5, 18:22].any()
+    assert ok[5:-5, 2:18].all() and ok[5:-5, 22:38].all()
+    # the documented limit: the same jump blended over ~4 px, as a render of large splats makes
+    # it, is a ramp that is nearly linear in 1/z, i.e. looks like a steep slanted plane in depth
+    # alone, and its mixed pixels are kept (the spread test drops them)
+    soft = 1.0 + 1.0 / (1.0 + np.exp(-(u - 19.5) / 1.2))
+    ok = planar_neighbourhood(soft, np.ones_like(soft, bool), 0.05)
+    mixed = (soft > 1.05) & (soft < 1.95)
+    assert ok[5:-5][mixed[5:-5]].mean() > 0.9
+    # invalid pixels drop their 5x5 neighbourhood
     valid = np.ones_like(step, bool)
     valid[10, 10] = False
     ok = planar_neighbourhood(np.full((30, 40), 2.0), valid, 0.05)
-    assert not ok[10, 10] and not ok[9, 10] and not ok[10, 11] and ok[12, 12]
+    assert not ok[10, 10] and not ok[8, 10] and not ok[10, 12] and ok[13, 13]
 
 
 def test_planar_template_depth_on_a_grazing_floor():

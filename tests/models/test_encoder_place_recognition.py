@@ -130,6 +130,16 @@ def test_query_precision_recall_known_answer():
     assert q["recall_at_precision_1.0"] == 0.5
     assert q["recall_at_precision_0.95"] == 0.5
     assert q["top1_precision"] == pytest.approx(3 / 4)
+    # ties are accepted together: two queries at 0.8, one right, one wrong -> P 0.5, not 1.0
+    S2 = np.zeros((3, 3))
+    S2[0, 2] = S2[2, 0] = S2[1, 2] = S2[2, 1] = 0.8
+    C2 = np.zeros((3, 3))
+    C2[0, 2] = C2[2, 0] = 0.5
+    q2 = query_precision_recall(S2, C2, np.array([0, 0, 1]), positive=0.3, recall=0.5)
+    assert q2["precision_at_recall_0.5"] == pytest.approx(2 / 3)      # all three accepted at 0.8
+    assert q2["recall_at_precision_1.0"] == 0.0
+    q3 = query_precision_recall(S2, C2, np.array([0, 0, 1]), positive=0.3, recall=1.01)
+    assert q3["precision_at_recall_1.01"] == 0.0 and q3["threshold_at_recall_1.01"] is None
     with pytest.raises(ValueError, match="two groups"):
         query_precision_recall(S, C, np.zeros(5))
     with pytest.raises(ValueError, match="must both be"):

@@ -64,8 +64,8 @@ def test_grazing_floor_planar_depth_is_exact_expected_depth_is_short():
     assert torch.equal(e.color, p.color) and torch.equal(e.opacity, p.opacity)
 
 
-def test_planar_depth_is_exact_on_a_tilted_wall_from_a_rotated_camera():
-    # the floor splats seen by a camera yawed 20 deg and pitched down 10 deg, 0.3 m to the side
+def test_planar_depth_is_exact_on_a_floor_seen_from_a_rotated_camera():
+    # the floor splats seen by a camera yawed 20 deg and pitched 10 deg, 0.3 m to the side
     g = floor_of_splats(height=1.2)
     T = se3_exp(np.array([0.3, 0.0, 0.0, np.radians(-10.0), np.radians(20.0), 0.0]))
     e, p = _both(g, T)
@@ -115,6 +115,9 @@ def test_planar_mode_refuses_gradients_and_other_backends():
     with pytest.raises(ValueError, match="not differentiable"):
         render(g, np.eye(4), INTR.K, INTR.width, INTR.height, backend="numba", depth_mode="planar",
                pose_delta=xi)
+    T = torch.eye(4, dtype=torch.float64, requires_grad=True)
+    with pytest.raises(ValueError, match="not differentiable"):
+        render(g, T, INTR.K, INTR.width, INTR.height, backend="numba", depth_mode="planar")
     with pytest.raises(ValueError, match="numba"):
         render(g, np.eye(4), INTR.K, INTR.width, INTR.height, backend="torch", depth_mode="planar")
     with pytest.raises(ValueError, match="depth_mode"):
@@ -125,3 +128,12 @@ def test_planar_mode_refuses_gradients_and_other_backends():
                                                                "colors")),
                    np.eye(3), np.zeros(3), *INTR.K[[0, 1, 0, 1], [0, 1, 2, 2]], INTR.width, INTR.height,
                    0.01, 100.0, planar_depth=True, record=True)
+    args = [getattr(g, k).detach().numpy() for k in ("means", "quats", "log_scales", "opacity_logits", "colors")]
+    cam = (np.eye(3), np.zeros(3), *INTR.K[[0, 1, 0, 1], [0, 1, 2, 2]], INTR.width, INTR.height, 0.01, 100.0)
+    for bad in ({"flat_max": -0.5}, {"flat_max": 0.0}, {"reach": -1.0}):
+        with pytest.raises(ValueError, match="flat_max > 0 and reach >= 0"):
+            rn.forward(*args, *cam, planar_depth=True, record=False, **bad)
+    st = rn.forward(*args, *cam, planar_depth=True, record=False)
+    h, w = INTR.height, INTR.width
+    with pytest.raises(ValueError, match="planar depth"):
+        rn.backward(st, np.zeros((h, w, 3)), np.zeros((h, w)), np.zeros((h, w)))
