@@ -333,7 +333,9 @@ class MappingConfig:
     depth without a gradient: the depth-scale alignment of a new keyframe, the seeding test
     "is the keyframe's depth in front of the map", the rendered-depth bias and the keyframe
     covisibility. The expected depth is biased short on slanted surfaces, so the alignment
-    scaled new keyframes down towards it (ours; numba backend only)."""
+    scaled new keyframes down towards it (ours; numba backend only). Not measured together with
+    ``lambda_depth_metric`` > 0: that term fits the *expected* depth to keyframe depths that this
+    option aligns to the planar depth, and the two differ by 3-8 % on slanted surfaces."""
 
     align_depth_scale: bool = True
     """Scale each new keyframe's depth estimate by the median ratio rendered/estimated depth over

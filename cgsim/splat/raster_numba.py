@@ -239,13 +239,14 @@ def _plane_slopes(means, quats, log_scales, Rcw, tcw, fx, fy, cx, cy, valid, fla
 
 @njit(**_opts)
 def _bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors, tile, ntx,
-                soa, box, start, log_start, slope):
+                soa, box, start, log_start, slope, plane, planar):
     """Gather the visible Gaussians and count (tile, Gaussian) pairs.
 
     ``order`` [V] holds the visible Gaussians in increasing depth; rank r = position in it.
-    Fills the depth-sorted SoA table ``soa`` [V, 16] = (u, v, z, A, B, C, opacity, qmax,
-    r, g, b, then the planar-depth terms of ``slope`` [N, 5], or zeros when it has one row)
-    and ``box`` [V, 4]; ``start`` [ntiles + 1] becomes the prefix sums of pairs
+    Fills the depth-sorted SoA table ``soa`` [V, 11] = (u, v, z, A, B, C, opacity, qmax,
+    r, g, b), ``box`` [V, 4] and, for a planar-depth render (``planar``; ``slope`` [N, 5] per
+    Gaussian), ``plane`` [V, 5] in the same order (kept out of ``soa`` so
+    the normal render reads no more memory per pair than before); ``start`` [ntiles + 1] becomes the prefix sums of pairs
     per tile and ``log_start`` [ntiles + 1] the prefix sums of each tile's sum of
     (box ∩ tile) areas, an upper bound on its contributions that sizes the forward's
     contribution log. Returns the number of pairs.
@@ -260,9 +261,9 @@ def _bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors, tile
         soa[k, 3], soa[k, 4], soa[k, 5] = conA[g], conB[g], conC[g]
         soa[k, 6], soa[k, 7] = opac[g], qmax[g]
         soa[k, 8], soa[k, 9], soa[k, 10] = colors[g, 0], colors[g, 1], colors[g, 2]
-        planar = slope.shape[0] == u.shape[0]
-        for c in range(5):
-            soa[k, 11 + c] = slope[g, c] if planar else 0.0
+        if planar:
+            for c in range(5):
+                plane[k, c] = slope[g, c]
         bx0, bx1, by0, by1 = bbox[g, 0], bbox[g, 1], bbox[g, 2], bbox[g, 3]
         box[k, 0], box[k, 1], box[k, 2], box[k, 3] = bx0, bx1, by0, by1
         for ty in range(by0 // tile, by1 // tile + 1):
@@ -311,10 +312,10 @@ def _row_span(gu, A, invA, Bdy, Cdy2, qm, x0, x1):
 @njit(parallel=True, **_opts)
 def _composite_fwd(start, pairs, soa, box, width, height, tile, ntx,
                    out_color, out_dacc, out_O, out_T, out_last, tile_jmax, n_eval,
-                   record, log_start, log_code, log_G, pair_end, planar):
+                   record, log_start, log_code, log_G, pair_end, planar, plane):
     """Front-to-back compositing per tile; see module docstring.
 
-    ``planar``: accumulate each Gaussian's plane depth at the pixel (``soa`` columns 11-15,
+    ``planar``: accumulate each Gaussian's plane depth at the pixel (``plane`` [V, 5],
     :func:`_plane_slopes`) instead of its centre depth (forward only: the backward
     differentiates the centre depth).
 
@@ -360,7 +361,9 @@ def _composite_fwd(start, pairs, soa, box, width, height, tile, ntx,
             # cheaper than a sqrt per row; measured ~15% on the room scene.
             span = x1 - x0 >= SPAN_MIN_WIDTH
             r, gg, bb = soa[k, 8], soa[k, 9], soa[k, 10]
-            pa, pb, pc, pd, pe = soa[k, 11], soa[k, 12], soa[k, 13], soa[k, 14], soa[k, 15]
+            pa = pb = pc = pd = pe = 0.0
+            if planar:
+                pa, pb, pc, pd, pe = plane[k, 0], plane[k, 1], plane[k, 2], plane[k, 3], plane[k, 4]
             for py in range(y0, y1 + 1):
                 dy = py - gv
                 by = 2.0 * B * dy
@@ -1017,7 +1020,7 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     ntiles = ntx * nty
     nv = order.shape[0]
     ls = _lease()
-    soa = ls.get("soa", (nv, 16))
+    soa = ls.get("soa", (nv, 11))
     box = ls.get("box", (nv, 4), np.int32)
     start = ls.get("start", (ntiles + 1,), np.int64)
     log_start = ls.get("log_start", (ntiles + 1,), np.int64)
@@ -1026,8 +1029,10 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
         slope = _scratch.get("slope", (n, 5))
         kern["plane_slopes"](means, quats, log_scales, R_cw, t_cw, fx, fy, cx, cy, valid, float(flat_max),
                              float(reach), slope)
+    plane = ls.get("plane", (nv, 5)) if planar_depth and n else _NOSLOPE
     npairs = int(_bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors,
-                             tile, ntx, soa, box, start, log_start, slope))
+                             tile, ntx, soa, box, start, log_start, slope, plane,
+                             bool(planar_depth and n)))
     pairs = ls.get("pairs", (npairs,), np.int32)
     _bin_fill(box, tile, ntx, start, _scratch.get("fill", (ntiles,), np.int64), pairs)
     record = bool(record) and tile <= 0xFFFF
@@ -1047,7 +1052,7 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     n_eval = _scratch.get("n_eval_f", (ntx * nty,), np.int64)
     kern["composite_fwd"](start, pairs, soa, box, width, height, tile, ntx,
                    color, depth_acc, opacity, T_final, last, tile_jmax, n_eval,
-                   record, log_start, log_code, log_G, pair_end, bool(planar_depth))
+                   record, log_start, log_code, log_G, pair_end, bool(planar_depth), plane)
     st = ForwardState(means, quats, log_scales, logits, R_cw, t_cw, fx, fy, lims,
                       width, height, tile, ntx, valid, radii, order, soa, box, start, pairs,
                       color, depth_acc, opacity, T_final, last, tile_jmax, int(n_eval.sum()))
