@@ -207,9 +207,10 @@ class Mapper:
     def render(self, T_world_cam):
         """Render the current map (no grad) -> RenderOutput; its depth is the planar depth with
         ``mapping.planar_depth``."""
-        from .tracker import planar_depth_available
+        from cgsim.splat.rasterize import planar_depth_available
 
-        kw = {"depth_mode": "planar"} if self.cfg.planar_depth and planar_depth_available(self.backend, self.gmap) else {}
+        planar = self.cfg.planar_depth and planar_depth_available(self.backend, self.gmap.means.device)
+        kw = {"depth_mode": "planar"} if planar else {}
         with torch.no_grad():
             return self._render(T_world_cam, **kw)
 
@@ -328,14 +329,12 @@ class Mapper:
         loss = c.lambda_color * (out.color - obs).abs().mean()
         if c.lambda_ssim > 0 and min(obs.shape[:2]) >= 11:
             loss = loss + c.lambda_ssim * dssim_loss_fast(out.color, obs)
+        m = (d > 0) & (out.opacity.detach() > 0.5)      # pixels both depth terms compare
         if c.lambda_depth > 0:
-            m = (d > 0) & (out.opacity.detach() > 0.5)
             loss = loss + c.lambda_depth * pearson_depth_loss(d, out.depth, m)
-        if c.lambda_depth_metric > 0:
-            m = (d > 0) & (out.opacity.detach() > 0.5)
-            if bool(m.any()):
-                r = torch.log(out.depth[m].clamp_min(1e-3)) - torch.log(d[m])
-                loss = loss + c.lambda_depth_metric * r.abs().mean()
+        if c.lambda_depth_metric > 0 and bool(m.any()):
+            r = torch.log(out.depth[m].clamp_min(1e-3)) - torch.log(d[m])
+            loss = loss + c.lambda_depth_metric * r.abs().mean()
         return loss
 
     def _view_grad_norm(self, T_world_cam: np.ndarray, intr: CameraIntrinsics | None = None) -> torch.Tensor:

@@ -142,11 +142,6 @@ def planar_neighbourhood(depth: np.ndarray, valid: np.ndarray, tol: float, radiu
     return out
 
 
-def planar_depth_available(backend: str, gmap) -> bool:
-    """Whether ``render(..., depth_mode="planar")`` runs for this backend and map (numba, CPU)."""
-    return backend == "numba" or (backend == "auto" and gmap.means.device.type == "cpu")
-
-
 def radius2_map(intr: CameraIntrinsics, width: int | None = None, height: int | None = None) -> np.ndarray:
     """[H, W] float32 squared radius from the principal point, 1 at the farthest image corner
     (the vignetting model's r^2); ``width``/``height`` other than the intrinsics' rescale them."""
@@ -413,12 +408,15 @@ class Tracker:
     def _template(self, gmap, T_cw: np.ndarray, intr: CameraIntrinsics):
         """Render the model at ``T_cw`` once -> (gray [h, w] f32, depth, valid mask)."""
         cfg = self.cfg
-        kw = {"depth_mode": "planar"} if cfg.gn_planar_depth and planar_depth_available(self.backend, gmap) else {}
+        from cgsim.splat.rasterize import planar_depth_available
+
+        planar = cfg.gn_planar_depth and planar_depth_available(self.backend, gmap.means.device)
+        kw = {"depth_mode": "planar"} if planar else {}
         with torch.no_grad():
             out = _render(gmap, se3_inverse(T_cw), intr, self.backend, **kw)
         op = out.opacity.numpy()
         dep = out.depth.numpy()
-        if cfg.low_alpha_depth and not kw:     # planar depth removes the same bias; they do not stack
+        if cfg.low_alpha_depth and not planar:     # planar depth removes the same bias; they do not stack
             from .mapper import low_alpha_depth
 
             dep = low_alpha_depth(gmap, se3_inverse(T_cw), intr, self.backend, dep)

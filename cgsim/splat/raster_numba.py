@@ -245,9 +245,9 @@ def _bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors, tile
     ``order`` [V] holds the visible Gaussians in increasing depth; rank r = position in it.
     Fills the depth-sorted SoA table ``soa`` [V, 11] = (u, v, z, A, B, C, opacity, qmax,
     r, g, b), ``box`` [V, 4] and, for a planar-depth render (``planar``; ``slope`` [N, 5] per
-    Gaussian), ``plane`` [V, 5] in the same order (kept out of ``soa`` so
-    the normal render reads no more memory per pair than before); ``start`` [ntiles + 1] becomes the prefix sums of pairs
-    per tile and ``log_start`` [ntiles + 1] the prefix sums of each tile's sum of
+    Gaussian), ``plane`` [V, 5] in the same order (kept out of ``soa`` so the normal render
+    reads no more memory per pair than before); ``start`` [ntiles + 1] becomes the prefix
+    sums of pairs per tile and ``log_start`` [ntiles + 1] the prefix sums of each tile's sum of
     (box ∩ tile) areas, an upper bound on its contributions that sizes the forward's
     contribution log. Returns the number of pairs.
     """
@@ -988,8 +988,9 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
 
     ``planar_depth``: ``depth_acc`` accumulates each flat Gaussian's plane depth at the pixel
     instead of its centre depth (:func:`_plane_slopes`; smallest scale <= ``flat_max`` x the
-    middle one; at most 3 x its largest scale + ``reach`` x its depth away from the centre). The expected depth of opaque splats on a slanted surface (a floor seen at a
-    grazing angle) is biased towards the camera when each splat counts with its centre depth:
+    middle one; at most 3 x its largest scale + ``reach`` x its depth away from the centre).
+    The expected depth of opaque splats on a slanted surface (a floor seen at a grazing angle)
+    is biased towards the camera when each splat counts with its centre depth:
     the front splats covering a pixel have the larger weights. With plane depths every splat
     of the surface reports the surface's depth at that pixel. Forward only (no ``record``).
     """
@@ -1024,15 +1025,15 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     box = ls.get("box", (nv, 4), np.int32)
     start = ls.get("start", (ntiles + 1,), np.int64)
     log_start = ls.get("log_start", (ntiles + 1,), np.int64)
-    slope = _NOSLOPE
-    if planar_depth and n:
+    planar = bool(planar_depth and n)
+    slope = plane = _NOSLOPE
+    if planar:
         slope = _scratch.get("slope", (n, 5))
         kern["plane_slopes"](means, quats, log_scales, R_cw, t_cw, fx, fy, cx, cy, valid, float(flat_max),
                              float(reach), slope)
-    plane = ls.get("plane", (nv, 5)) if planar_depth and n else _NOSLOPE
+        plane = ls.get("plane", (nv, 5))
     npairs = int(_bin_gather(order, bbox, u, v, z, conA, conB, conC, opac, qmax, colors,
-                             tile, ntx, soa, box, start, log_start, slope, plane,
-                             bool(planar_depth and n)))
+                             tile, ntx, soa, box, start, log_start, slope, plane, planar))
     pairs = ls.get("pairs", (npairs,), np.int32)
     _bin_fill(box, tile, ntx, start, _scratch.get("fill", (ntiles,), np.int64), pairs)
     record = bool(record) and tile <= 0xFFFF
@@ -1052,7 +1053,7 @@ def forward(means, quats, log_scales, logits, colors, R_cw, t_cw, fx, fy, cx, cy
     n_eval = _scratch.get("n_eval_f", (ntx * nty,), np.int64)
     kern["composite_fwd"](start, pairs, soa, box, width, height, tile, ntx,
                    color, depth_acc, opacity, T_final, last, tile_jmax, n_eval,
-                   record, log_start, log_code, log_G, pair_end, bool(planar_depth), plane)
+                   record, log_start, log_code, log_G, pair_end, planar, plane)
     st = ForwardState(means, quats, log_scales, logits, R_cw, t_cw, fx, fy, lims,
                       width, height, tile, ntx, valid, radii, order, soa, box, start, pairs,
                       color, depth_acc, opacity, T_final, last, tile_jmax, int(n_eval.sum()))

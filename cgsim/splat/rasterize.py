@@ -215,6 +215,15 @@ def _gsplat_usable(device: torch.device) -> bool:
     return raster_gsplat.available()
 
 
+def planar_depth_available(backend: str, device: torch.device | str = "cpu") -> bool:
+    """Whether ``render(..., depth_mode="planar")`` runs for this backend on maps on ``device``:
+    the numba backend, which "auto" resolves to unless gsplat is usable there."""
+    device = torch.device(device)
+    if backend == "auto":
+        backend = "gsplat" if _gsplat_usable(device) else "numba"
+    return backend == "numba" and device.type == "cpu"
+
+
 def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str = "auto",
            background=None, pose_delta: torch.Tensor | None = None, pose_only: bool = False,
            near: float = 0.01, far: float = 100.0, tile_size: int = 16,
