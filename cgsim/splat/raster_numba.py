@@ -64,9 +64,15 @@ _EXP_KMAX = 64 * _EXP_STEPS - 1
 # forward/backward runs on the second core while the tracking thread renders (agents/agent.py
 # ``mapping.threaded``). error_model numpy: no ZeroDivision checks.
 _opts = dict(fastmath=True, cache=True, error_model="numpy", nogil=True)
+# Helpers called from the kernels are inlined in numba's IR, before LLVM sees them: LLVM-level
+# inlining of a separately compiled helper depends on whether that helper was compiled in this
+# process or loaded from numba's on-disk cache, and under fastmath (FMA contraction) the
+# kernels then rounded differently in the last bit depending on the cache's history -- enough
+# to change a chaotic SLAM run's digits (docs/missions.md, "Reproducibility").
+_inline_opts = dict(_opts, inline="always")
 
 
-@njit(**_opts)
+@njit(**_inline_opts)
 def _exp_neg(x):
     """exp(x) for x <= 0 (0 below -44, where alpha is far under 1/255 anyway); relative
     error ~2e-13. libm exp is the single biggest cost of the inner loop."""
@@ -94,7 +100,7 @@ def _quat_rot(qw, qx, qy, qz):
     return w, x, y, z, n, R
 
 
-@njit(**_opts)
+@njit(**_inline_opts)
 def _mm(A, B):
     """3x3 @ 3x3 on row-major 9-tuples."""
     return (A[0] * B[0] + A[1] * B[3] + A[2] * B[6], A[0] * B[1] + A[1] * B[4] + A[2] * B[7],
@@ -105,7 +111,7 @@ def _mm(A, B):
             A[6] * B[2] + A[7] * B[5] + A[8] * B[8])
 
 
-@njit(**_opts)
+@njit(**_inline_opts)
 def _tr(A):
     return (A[0], A[3], A[6], A[1], A[4], A[7], A[2], A[5], A[8])
 
@@ -291,7 +297,7 @@ def _bin_fill(box, tile, ntx, start, fill, pairs):
                 fill[t] += 1
 
 
-@njit(**_opts)
+@njit(**_inline_opts)
 def _row_span(gu, A, invA, Bdy, Cdy2, qm, x0, x1):
     """Pixel columns [xa, xb] of one row where q = A dx^2 + 2 Bdy dx + Cdy2 <= qm.
 
@@ -801,12 +807,29 @@ def _serial(par):
     name so numba's on-disk cache keeps the two apart. One thread uses these: they never
     start numba's thread pool, which, once started, fought torch's OpenMP threads on the
     2-core VMs (a pose step went from 20 to 70 ms CPU with torch at 2 threads)."""
-    py = par.py_func
-    fn = types.FunctionType(py.__code__, py.__globals__, py.__name__ + "_serial",
-                            py.__defaults__, py.__closure__)
-    fn.__qualname__ = py.__qualname__ + "_serial"
+    return _clone(par, "_serial", _opts, _SERIAL_HELPERS)
+
+
+def _clone(disp, suffix, opts, helpers=None):
+    """Compile ``disp``'s Python function again under ``name + suffix`` with ``opts``, its
+    global helper names rebound to ``helpers`` (name -> dispatcher)."""
+    py = disp.py_func
+    glb = py.__globals__
+    if helpers:
+        glb = dict(glb)
+        glb.update(helpers)
+    fn = types.FunctionType(py.__code__, glb, py.__name__ + suffix, py.__defaults__, py.__closure__)
+    fn.__qualname__ = py.__qualname__ + suffix
     fn.__doc__ = py.__doc__
-    return njit(**_opts)(fn)
+    return njit(**opts)(fn)
+
+
+# The serial kernels inline every helper in numba's IR (see _inline_opts). The parallel ones
+# keep _quat_rot/_cov_cam as calls: inlined into a prange body, their tuple returns trip an
+# assertion in numba's parfor array analysis (numba 0.68).
+_quat_rot_inline = _clone(_quat_rot, "_inline", _inline_opts)
+_SERIAL_HELPERS = {"_quat_rot": _quat_rot_inline,
+                   "_cov_cam": _clone(_cov_cam, "_inline", _inline_opts, {"_quat_rot": _quat_rot_inline})}
 
 
 _PAR = dict(project=_project, plane_slopes=_plane_slopes, composite_fwd=_composite_fwd,

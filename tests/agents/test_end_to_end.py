@@ -35,15 +35,12 @@ def imu(t0, t1, rate=200.0, h=1e-4):
     return ImuSamples(ts, np.array(acc).reshape(-1, 3), np.array(gyr).reshape(-1, 3))
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    torch.set_flush_denormal(True)
-    root = tmp_path_factory.mktemp("synthetic") / "agent_0"
+def write_dataset(root, frames: int):
     g = textured_room()
     intr = CameraIntrinsics.from_fov(64, 48, 60.0)
     with DatasetWriter(root, intr, T_CAM_IMU, ImuNoise.zero(), extra_calib={"fps": 10.0}) as w:
         w.add_imu(imu(-0.5, 0.0))
-        for i in range(8):
+        for i in range(frames):
             t = 0.1 * i
             if i:
                 w.add_imu(imu(t - 0.1, t))
@@ -53,6 +50,12 @@ def dataset(tmp_path_factory):
             depth = np.where(r.opacity.numpy() > 0.5, r.depth.numpy(), 0).astype(np.float32)
             w.add_frame(t, rgb, depth, cam_pose(t))
     return root
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    torch.set_flush_denormal(True)
+    return write_dataset(tmp_path_factory.mktemp("synthetic") / "agent_0", 8)
 
 
 def test_run_slam_writes_everything(dataset, tmp_path):
@@ -72,3 +75,36 @@ def test_run_slam_writes_everything(dataset, tmp_path):
     assert saved["depth_model"] == "simulated" and saved["depth_model_uses_ground_truth"]
     assert m["ate_rmse_m"] < 0.05  # 8 frames, 10 cm of motion: a loose sanity bound
     assert SlamConfig.from_yaml(out / "config.yaml").mapping.iterations_per_keyframe == 8
+
+
+_RUN_IN_CHILD = """
+import hashlib, sys
+from agents.config import SlamConfig
+from agents.runner import run_slam
+run_slam(sys.argv[1], sys.argv[2], SlamConfig(), progress=False, record=False)
+print(hashlib.md5(open(sys.argv[2] + "/trajectory.txt", "rb").read()).hexdigest())
+"""
+
+
+def test_fresh_compile_and_cached_kernels_give_the_same_run(tmp_path):
+    """The run must not depend on whether numba compiled the kernels in this process or loaded
+    them from its on-disk cache. Before the rasterizer's helpers were inlined in numba's IR
+    (raster_numba._inline_opts) the first run after emptying the cache rounded differently in
+    the last bit and this 12-frame run's trajectory differed (docs/missions.md, Reproducibility)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    dataset = write_dataset(tmp_path / "data" / "agent_0", 12)  # 8 frames did not show it
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba_cache"), "CGSIM_RASTER_THREADS": "1",
+           "PYTHONPATH": str(root)}
+    digests = []
+    for i in range(2):  # 1: empty cache, everything compiled here; 2: everything loaded from it
+        p = subprocess.run([sys.executable, "-c", _RUN_IN_CHILD, str(dataset), str(tmp_path / f"run{i}")],
+                           cwd=root, env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-2000:]
+        digests.append(p.stdout.strip().splitlines()[-1])
+    assert any(f.suffix == ".nbi" for f in (tmp_path / "numba_cache").rglob("*"))  # the cache was used
+    assert digests[0] == digests[1]
