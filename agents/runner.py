@@ -31,7 +31,7 @@ def _peak_rss_mib() -> float:
 
 def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray | None = None) -> dict:
     """ATE RMSE [m] with SE(3), Sim(3) and first-pose ('origin') alignment (cgsim.eval)."""
-    from cgsim.eval import ate
+    from cgsim.eval import ate, ate_breakdown
 
     T_est = np.asarray(T_est)
     T_ref = np.asarray(T_ref)
@@ -46,6 +46,9 @@ def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray 
     out["ate_rmse_sim3_m"] = float(r.rmse)
     out["sim3_scale"] = float(getattr(r, "scale", float("nan")))
     out["ate_rmse_origin_m"] = float(ate(T_est, T_ref, align="origin").rmse)
+    # where the Sim(3) residual lies (along / lateral / vertical) and the scale per 10 poses
+    # (1 s at 10 Hz); cgsim's worlds are z-up, a TUM world's up is unknown (reported anyway)
+    out["ate_breakdown_sim3"] = ate_breakdown(T_est, T_ref, align="sim3").to_dict()
     return out
 
 

@@ -506,9 +506,87 @@ def rpe(
     return RpeResult(trans_errors=trans, rot_errors=rot, pairs=pairs, delta=float(delta), delta_unit=delta_unit)
 
 
+
+# ------------------------------------------------------------------------------- error breakdown
+
+
+@dataclass(frozen=True, slots=True)
+class AteBreakdown:
+    """Where an aligned trajectory's position error lies. Metres (RMSE over the poses).
+
+    ``along``: along the reference's horizontal direction of travel at that pose; ``vertical``: along
+    ``up``; ``lateral``: the rest (horizontal, across the direction of travel).
+    ``local_scale``: for consecutive windows of ``window`` poses, the estimated over the
+    reference path length inside the window (unaligned, so a map that shrinks shows < 1 in
+    every window while a global Sim(3) scale only shows the mean); windows where the
+    reference moves less than ``min_path_m`` are skipped.
+    """
+
+    align: str
+    along: float
+    lateral: float
+    vertical: float
+    local_scale: np.ndarray  # [W]
+    window: int
+
+    def to_dict(self) -> dict:
+        ls = self.local_scale
+        q = (lambda f: float(f(ls)) if ls.size else float("nan"))
+        return {"align": self.align, "along_m": self.along, "lateral_m": self.lateral,
+                "vertical_m": self.vertical, "window_poses": self.window,
+                "local_scale_min": q(np.min), "local_scale_median": q(np.median),
+                "local_scale_max": q(np.max)}
+
+
+def ate_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "sim3",
+                  up=(0.0, 0.0, 1.0), window: int = 10, min_path_m: float = 0.05) -> AteBreakdown:
+    """Split the ATE into along-track / lateral / vertical parts and measure the local scale.
+
+    T_est, T_ref: associated [N, 4, 4] ``T_world_cam`` (as :func:`ate`); ``up``: the reference
+    world's up axis (cgsim's simulated worlds are z-up; pass the gravity-up direction of other
+    datasets). The direction of travel at pose i is the central difference of the reference
+    positions over +-2 poses; where the reference barely moves (< 1 mm over that span) the
+    error counts as lateral/vertical only. ``window`` poses per local-scale window (10 = 1 s at
+    10 Hz). The three RMSEs add up in quadrature to ``ate(..., align).rmse``.
+    """
+    up = np.asarray(up, dtype=np.float64).reshape(3)
+    if not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
+        raise ValueError(f"ate_breakdown: up must be a finite non-zero 3-vector, got {up!r}")
+    if int(window) < 1:
+        raise ValueError(f"ate_breakdown: window must be >= 1 pose, got {window!r}")
+    T_al, _, _ = align_trajectory(T_est, T_ref, align)
+    T_ref = np.asarray(T_ref, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    p_ref = T_ref[:, :3, 3]
+    err = T_al[:, :3, 3] - p_ref
+    n = len(p_ref)
+    k = 2
+    lo, hi = np.maximum(np.arange(n) - k, 0), np.minimum(np.arange(n) + k, n - 1)
+    tang = p_ref[hi] - p_ref[lo]
+    tang = tang - np.outer(tang @ up, up)               # horizontal direction of travel
+    tn = np.linalg.norm(tang, axis=1)
+    moving = tn > 1e-3
+    tang[moving] /= tn[moving, None]
+    tang[~moving] = 0.0
+    e_vert = err @ up
+    e_along = np.einsum("ij,ij->i", err, tang)
+    e_lat2 = np.maximum(np.sum(err ** 2, axis=1) - e_vert ** 2 - e_along ** 2, 0.0)
+    rms = (lambda x: float(np.sqrt(np.mean(x))))
+    p_est = np.asarray(T_est, dtype=np.float64)[:, :3, 3]
+    scales = []
+    w = int(window)
+    for a in range(0, n - w, w):
+        lr = np.linalg.norm(np.diff(p_ref[a:a + w + 1], axis=0), axis=1).sum()
+        le = np.linalg.norm(np.diff(p_est[a:a + w + 1], axis=0), axis=1).sum()
+        if lr >= min_path_m:
+            scales.append(le / lr)
+    return AteBreakdown(align=align, along=rms(e_along ** 2), lateral=rms(e_lat2), vertical=rms(e_vert ** 2),
+                        local_scale=np.asarray(scales), window=w)
+
 __all__ = [
     "ALIGN_MODES",
     "AssociationError",
+    "AteBreakdown",
     "AteResult",
     "RpeResult",
     "align_trajectory",
@@ -516,6 +594,7 @@ __all__ = [
     "apply_alignment",
     "associate",
     "ate",
+    "ate_breakdown",
     "evaluate_ate",
     "rpe",
     "rpe_pairs",

@@ -376,3 +376,69 @@ def test_bad_input_raises_clear_errors():
         rpe(T, T, delta=20)
     with pytest.raises(ValueError, match="method"):
         associate(np.arange(3.0), np.arange(3.0), method="fuzzy")
+
+
+# ---------------------------------------------------------------- error breakdown
+
+def _line(n=100, speed=0.15):
+    """Reference: a walk along x at `speed` m per pose (1.5 m/s at 10 Hz) with a 0.3 m sideways
+    S-bend (a straight line leaves the alignment's roll undetermined), camera height 1.5 m."""
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = speed * np.arange(n)
+    T[:, 1, 3] = 0.3 * np.sin(2 * np.pi * np.arange(n) / (n - 1))
+    T[:, 2, 3] = 1.5
+    return T
+
+
+def test_ate_breakdown_finds_a_vertical_bow_and_a_short_scale():
+    from cgsim.eval.trajectory import ate_breakdown
+
+    ref = _line()
+    n = len(ref)
+    est = ref.copy()
+    est[:, :3, 3] *= 0.98                                         # every step 2 % short
+    bow = 0.05 * np.cos(2 * np.pi * np.arange(n) / (n - 1))       # symmetric: no alignment absorbs it
+    est[:, 2, 3] += bow
+    b = ate_breakdown(est, ref, align="sim3")
+    assert b.vertical == pytest.approx(np.sqrt(np.mean((bow - bow.mean()) ** 2)), rel=0.05)
+    assert b.along < 2e-3 and b.lateral < 2e-3
+    assert b.local_scale.size == 9                               # 9 full windows of 10 poses in 100
+    np.testing.assert_allclose(b.local_scale, 0.98, atol=2e-3)
+    # the three parts are the ATE in quadrature
+    assert np.sqrt(b.along ** 2 + b.lateral ** 2 + b.vertical ** 2) == pytest.approx(ate(est, ref, "sim3").rmse, rel=1e-9)
+    d = b.to_dict()
+    assert d["local_scale_median"] == pytest.approx(0.98, abs=2e-3) and d["window_poses"] == 10
+
+
+def test_ate_breakdown_separates_along_and_lateral():
+    from cgsim.eval.trajectory import ate_breakdown
+
+    ref = _line()
+    n = len(ref)
+    wave = 0.04 * np.sin(4 * np.pi * np.arange(n) / (n - 1))
+    side = ref.copy()
+    side[:, 1, 3] += wave                                       # sideways wobble
+    b = ate_breakdown(side, ref, align="se3")
+    assert b.lateral > 0.02 and b.along < 0.2 * b.lateral and b.vertical < 1e-9
+    ahead = ref.copy()
+    ahead[:, 0, 3] += wave                                      # surging along the path
+    b = ate_breakdown(ahead, ref, align="se3")
+    assert b.along > 0.02 and b.lateral < 0.2 * b.along and b.vertical < 1e-9
+    # a different up axis (y-up world): the same surge is still along-track, nothing vertical
+    flip = np.diag([1.0, 0.0, 0.0, 1.0]) + np.array([[0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 0]])
+    b2 = ate_breakdown(flip @ ahead, flip @ ref, align="se3", up=(0, 1, 0))
+    assert b2.along == pytest.approx(b.along, rel=1e-6) and b2.vertical < 1e-9
+
+
+def test_ate_breakdown_rejects_bad_arguments():
+    from cgsim.eval.trajectory import ate_breakdown
+
+    ref = _line(30)
+    with pytest.raises(ValueError, match="up"):
+        ate_breakdown(ref, ref, up=(0, 0, 0))
+    with pytest.raises(ValueError, match="window"):
+        ate_breakdown(ref, ref, window=0)
+    static = np.tile(np.eye(4), (30, 1, 1))                     # no motion: no scale windows, no along part
+    static[:, 0, 3] = np.random.default_rng(0).normal(0, 1e-5, 30)
+    b = ate_breakdown(static + 0.0, static, align="origin")
+    assert b.local_scale.size == 0 and np.isnan(b.to_dict()["local_scale_median"])
