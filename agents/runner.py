@@ -40,7 +40,7 @@ def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray 
     out = {}
     if len(T_est) < 3:
         return {"ate_rmse_m": float("nan"), "ate_rmse_sim3_m": float("nan"), "ate_rmse_origin_m": float("nan"),
-                "sim3_scale": float("nan")}
+                "sim3_scale": float("nan"), "ate_breakdown_sim3": None}
     out["ate_rmse_m"] = float(ate(T_est, T_ref, align="se3").rmse)
     r = ate(T_est, T_ref, align="sim3")
     out["ate_rmse_sim3_m"] = float(r.rmse)
@@ -48,7 +48,10 @@ def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray 
     out["ate_rmse_origin_m"] = float(ate(T_est, T_ref, align="origin").rmse)
     # where the Sim(3) residual lies (along / lateral / vertical) and the scale per 10 poses
     # (1 s at 10 Hz); cgsim's worlds are z-up, a TUM world's up is unknown (reported anyway)
-    out["ate_breakdown_sim3"] = ate_breakdown(T_est, T_ref, align="sim3").to_dict()
+    try:  # a diagnostic: it must not cost the run the ATE numbers above
+        out["ate_breakdown_sim3"] = ate_breakdown(T_est, T_ref, align="sim3").to_dict()
+    except Exception as e:
+        out["ate_breakdown_sim3"] = {"error": str(e)}
     return out
 
 

@@ -516,7 +516,8 @@ class AteBreakdown:
 
     ``along``: along the reference's horizontal direction of travel at that pose; ``vertical``: along
     ``up``; ``lateral``: the rest (horizontal, across the direction of travel).
-    ``local_scale``: for consecutive windows of ``window`` poses, the estimated over the
+    ``local_scale``: for consecutive windows of ``window`` steps (``window`` + 1 poses, the
+    windows sharing their end poses; a last partial window is dropped), the estimated over the
     reference path length inside the window (unaligned, so a map that shrinks shows < 1 in
     every window while a global Sim(3) scale only shows the mean); windows where the
     reference moves less than ``min_path_m`` are skipped.
@@ -533,7 +534,7 @@ class AteBreakdown:
         ls = self.local_scale
         q = (lambda f: float(f(ls)) if ls.size else float("nan"))
         return {"align": self.align, "along_m": self.along, "lateral_m": self.lateral,
-                "vertical_m": self.vertical, "window_poses": self.window,
+                "vertical_m": self.vertical, "window_steps": self.window,
                 "local_scale_min": q(np.min), "local_scale_median": q(np.median),
                 "local_scale_max": q(np.max)}
 
@@ -546,11 +547,13 @@ def ate_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "sim3
     world's up axis (cgsim's simulated worlds are z-up; pass the gravity-up direction of other
     datasets). The direction of travel at pose i is the central difference of the reference
     positions over +-2 poses; where the reference barely moves (< 1 mm over that span) the
-    error counts as lateral/vertical only. ``window`` poses per local-scale window (10 = 1 s at
-    10 Hz). The three RMSEs add up in quadrature to ``ate(..., align).rmse``.
+    error counts as lateral/vertical only. ``window`` steps per local-scale window (10 = 1 s at
+    10 Hz); windows whose reference path is shorter than ``min_path_m`` are skipped. The poses
+    are taken as consecutive: with gaps (a ``valid`` mask) the tangent and the windows run
+    across them. The three RMSEs add up in quadrature to ``ate(..., align).rmse``.
     """
-    up = np.asarray(up, dtype=np.float64).reshape(3)
-    if not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
+    up = np.asarray(up, dtype=np.float64).reshape(-1)
+    if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
         raise ValueError(f"ate_breakdown: up must be a finite non-zero 3-vector, got {up!r}")
     if int(window) < 1:
         raise ValueError(f"ate_breakdown: window must be >= 1 pose, got {window!r}")

@@ -82,13 +82,17 @@ import hashlib, sys
 from agents.config import SlamConfig
 from agents.runner import run_slam
 run_slam(sys.argv[1], sys.argv[2], SlamConfig(), progress=False, record=False)
-print(hashlib.md5(open(sys.argv[2] + "/trajectory.txt", "rb").read()).hexdigest())
+import cgsim.splat.raster_numba as rn
+hits = sum(sum(d.stats.cache_hits.values()) for d in rn._SER.values())
+misses = sum(sum(d.stats.cache_misses.values()) for d in rn._SER.values())
+print(hits, misses, hashlib.md5(open(sys.argv[2] + "/trajectory.txt", "rb").read()).hexdigest())
 """
 
 
 def test_fresh_compile_and_cached_kernels_give_the_same_run(tmp_path):
     """The run must not depend on whether numba compiled the kernels in this process or loaded
-    them from its on-disk cache. Before the rasterizer's helpers were inlined in numba's IR
+    them from its on-disk cache (the 1-thread kernels, the default on <= 2 CPUs; the parallel
+    ones keep two helper calls, see raster_numba._SERIAL_HELPERS). Before the rasterizer's helpers were inlined in numba's IR
     (raster_numba._inline_opts) the first run after emptying the cache rounded differently in
     the last bit and this 12-frame run's trajectory differed (docs/missions.md, Reproducibility)."""
     import os
@@ -98,13 +102,16 @@ def test_fresh_compile_and_cached_kernels_give_the_same_run(tmp_path):
 
     root = Path(__file__).resolve().parents[2]
     dataset = write_dataset(tmp_path / "data" / "agent_0", 12)  # 8 frames did not show it
-    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba_cache"), "CGSIM_RASTER_THREADS": "1",
-           "PYTHONPATH": str(root)}
-    digests = []
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env.update(NUMBA_CACHE_DIR=str(tmp_path / "numba_cache"), CGSIM_RASTER_THREADS="1", PYTHONPATH=str(root))
+    runs = []
     for i in range(2):  # 1: empty cache, everything compiled here; 2: everything loaded from it
         p = subprocess.run([sys.executable, "-c", _RUN_IN_CHILD, str(dataset), str(tmp_path / f"run{i}")],
                            cwd=root, env=env, capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, p.stderr[-2000:]
-        digests.append(p.stdout.strip().splitlines()[-1])
-    assert any(f.suffix == ".nbi" for f in (tmp_path / "numba_cache").rglob("*"))  # the cache was used
-    assert digests[0] == digests[1]
+        hits, misses, digest = p.stdout.strip().splitlines()[-1].split()
+        runs.append((int(hits), int(misses), digest))
+    (h0, m0, d0), (h1, m1, d1) = runs
+    assert m0 > 0 and h0 == 0      # the serial kernels (1 thread) were compiled in the first child
+    assert h1 > 0 and m1 == 0      # ... and loaded from the cache in the second
+    assert d0 == d1

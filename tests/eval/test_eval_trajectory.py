@@ -402,12 +402,12 @@ def test_ate_breakdown_finds_a_vertical_bow_and_a_short_scale():
     b = ate_breakdown(est, ref, align="sim3")
     assert b.vertical == pytest.approx(np.sqrt(np.mean((bow - bow.mean()) ** 2)), rel=0.05)
     assert b.along < 2e-3 and b.lateral < 2e-3
-    assert b.local_scale.size == 9                               # 9 full windows of 10 poses in 100
+    assert b.local_scale.size == 9                               # 9 full windows of 10 steps in 100 poses
     np.testing.assert_allclose(b.local_scale, 0.98, atol=2e-3)
     # the three parts are the ATE in quadrature
     assert np.sqrt(b.along ** 2 + b.lateral ** 2 + b.vertical ** 2) == pytest.approx(ate(est, ref, "sim3").rmse, rel=1e-9)
     d = b.to_dict()
-    assert d["local_scale_median"] == pytest.approx(0.98, abs=2e-3) and d["window_poses"] == 10
+    assert d["local_scale_median"] == pytest.approx(0.98, abs=2e-3) and d["window_steps"] == 10
 
 
 def test_ate_breakdown_separates_along_and_lateral():
@@ -436,6 +436,8 @@ def test_ate_breakdown_rejects_bad_arguments():
     ref = _line(30)
     with pytest.raises(ValueError, match="up"):
         ate_breakdown(ref, ref, up=(0, 0, 0))
+    with pytest.raises(ValueError, match="up"):
+        ate_breakdown(ref, ref, up=(0, 1))
     with pytest.raises(ValueError, match="window"):
         ate_breakdown(ref, ref, window=0)
     static = np.tile(np.eye(4), (30, 1, 1))                     # no motion: no scale windows, no along part
