@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/align_remerge.py RUN_DIR [RUN_DIR ...] --out /tmp/rm --json results.json
 
 Variants (server.align_config.AlignConfig): ``rigid`` (pose_graph=False: the paper's rigid
-merge), ``pose_graph`` (default: odometry + inter-agent edges), ``pose_graph+loops``
-(loop_closure=True). Same agents' outputs for every variant (cgsim.eval.remerge), so the
+merge, the default), ``pose_graph`` (pose_graph=True: odometry + inter-agent edges),
+``pose_graph+loops`` (pose_graph=True, loop_closure=True). Same agents' outputs for every variant (cgsim.eval.remerge), so the
 differences are the server's alone. Prints one Markdown table; writes JSON with --json.
 """
 
@@ -18,7 +18,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-VARIANTS = {"rigid": {"pose_graph": False}, "pose_graph": {}, "pose_graph+loops": {"loop_closure": True}}
+# explicit flags: the defaults changed (pose graph off since session 4), and {} had silently
+# become the rigid merge again
+VARIANTS = {"rigid": {"pose_graph": False}, "pose_graph": {"pose_graph": True},
+            "pose_graph+loops": {"pose_graph": True, "loop_closure": True}}
 
 
 def main(argv=None) -> int:

@@ -190,13 +190,15 @@ class AlignConfig:
     """Pixels count when both renders' accumulated opacity exceeds this."""
     render_max_depth_diff_m: float = 0.5
     """Pixels whose depths differ more than this are outliers (occlusion edges) and ignored."""
-    pose_graph: bool = False
+    pose_graph: bool = True
     """After each merge, optimise all merged keyframe poses in one SE(3) pose graph (odometry +
     every verified inter-agent pair + loop edges) and deform each submap's Gaussians with their
-    anchor keyframe's correction (server/pose_graph.py). Off (default): the paper's rigid merge.
-    Off by default because it did not lower global ATE robustly: -2.5 cm on the 20 s apartment
-    runs with direct_window_s=0 and the VLAD codebook before 18:21, +0.9 / +1.5 cm with the final
-    defaults and codebook, -0.3 cm on the demo (benchmarks/results/align_pose_graph.md)."""
+    anchor keyframe's correction (server/pose_graph.py). Off: the paper's rigid merge.
+    On by default since session 6: re-merging the six session-6 mission runs (the agents' own
+    outputs, benchmarks/align_remerge.py) it lowered the global ATE on hall-two-squares from 34.4
+    to 20.2 cm, apartment-two-agents 21.0 -> 14.7, hall-three-agents 53.2 -> 51.0, and changed
+    the demo, hall Sq&FastStr and Sq&EgoCtr by <= 0.1 cm; it had been off since session 4, when
+    it gave -2.5, +0.9, +1.5 and -0.3 cm on worse agents (benchmarks/results/align_pose_graph.md)."""
     loop_closure: bool = False
     """With ``pose_graph``: also search each submap for its own revisits (encoding similarity +
     the same geometric verification) and add them as loop edges."""
