@@ -506,7 +506,6 @@ def rpe(
     return RpeResult(trans_errors=trans, rot_errors=rot, pairs=pairs, delta=float(delta), delta_unit=delta_unit)
 
 
-
 # ------------------------------------------------------------------------------- error breakdown
 
 
@@ -556,7 +555,7 @@ def ate_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "sim3
     if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
         raise ValueError(f"ate_breakdown: up must be a finite non-zero 3-vector, got {up!r}")
     if int(window) < 1:
-        raise ValueError(f"ate_breakdown: window must be >= 1 pose, got {window!r}")
+        raise ValueError(f"ate_breakdown: window must be >= 1 step, got {window!r}")
     T_al, _, _ = align_trajectory(T_est, T_ref, align)
     T_ref = np.asarray(T_ref, dtype=np.float64)
     up = up / np.linalg.norm(up)
@@ -585,6 +584,7 @@ def ate_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "sim3
             scales.append(le / lr)
     return AteBreakdown(align=align, along=rms(e_along ** 2), lateral=rms(e_lat2), vertical=rms(e_vert ** 2),
                         local_scale=np.asarray(scales), window=w)
+
 
 __all__ = [
     "ALIGN_MODES",

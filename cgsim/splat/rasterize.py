@@ -215,13 +215,18 @@ def _gsplat_usable(device: torch.device) -> bool:
     return raster_gsplat.available()
 
 
+def _resolve_backend(backend: str, device: torch.device) -> str:
+    """"auto" -> gsplat where it is usable for maps on ``device``, else numba."""
+    if backend == "auto":
+        return "gsplat" if _gsplat_usable(device) else "numba"
+    return backend
+
+
 def planar_depth_available(backend: str, device: torch.device | str = "cpu") -> bool:
     """Whether ``render(..., depth_mode="planar")`` runs for this backend on maps on ``device``:
     the numba backend, which "auto" resolves to unless gsplat is usable there."""
     device = torch.device(device)
-    if backend == "auto":
-        backend = "gsplat" if _gsplat_usable(device) else "numba"
-    return backend == "numba" and device.type == "cpu"
+    return _resolve_backend(backend, device) == "numba" and device.type == "cpu"
 
 
 def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str = "auto",
@@ -269,8 +274,7 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
         raise ValueError(f"render: need 0 < near < far, got near={near}, far={far}")
     g = _gaussian_tensors(gmap)
     dt, dev = g["means"].dtype, g["means"].device
-    if backend == "auto":
-        backend = "gsplat" if _gsplat_usable(dev) else "numba"
+    backend = _resolve_backend(backend, dev)
     planar = depth_mode == "planar"
     if planar:
         if backend != "numba":
