@@ -222,6 +222,10 @@ class SlamAgent:
         """
         with self.timer("prior"):
             T_prior = self.prior.predict(frame)
+        g_cam = getattr(self.prior, "measured_gravity_cam", None)
+        g_w = getattr(self.prior, "gravity_w", None)
+        if g_w is not None and np.all(np.isfinite(g_w)) and np.linalg.norm(g_w) > 0:
+            self.mapper.gravity_world = np.asarray(g_w, dtype=np.float64) / np.linalg.norm(g_w)
         first = not self.records
         depth_est = None
         if first:
@@ -264,6 +268,7 @@ class SlamAgent:
             rgb = self.tracker.photometric_correction(raw, gain)
             kf = Keyframe(frame.index, float(frame.t), T.copy(), rgb,
                           np.asarray(depth_est.depth, dtype=np.float32), depth_est.confidence)
+            kf.gravity_cam = None if g_cam is None else np.asarray(g_cam, dtype=np.float64).copy()
             if vig is not None:
                 # keyframes inserted before the vignetting estimate settled are re-corrected with
                 # the current one (their raw image and exposure gain are kept for that)

@@ -237,6 +237,14 @@ class MappingConfig:
     so once the Gaussians are seeded nothing in the window optimisation holds the map's
     metric scale; this term anchors it to the (aligned) keyframe depths."""
 
+    lambda_gravity: float = 0.0
+    """Weight [1/rad^2] of the gravity-tilt term in local BA (ours, beyond the paper): for each
+    refined keyframe, |R_cw' g_w - u_c|^2 with u_c the gravity direction the accelerometer measured
+    in that camera (``motion_prior.gravity_window_s``, ``ImuPrior.measured_gravity_cam``) and g_w
+    the map's gravity direction. Roll and pitch are observable from the IMU and the photometric
+    BA has no other hold on them (docs/slam.md). 100 makes a 0.01 rad tilt error (1 px at 160x120) cost
+    0.01 in the mapping loss. 0 = off (the paper)."""
+
     lr_cam_translation: float = 0.001
     """Learning rate of keyframe translations in local BA (paper: camera t LR 0.001)."""
 
@@ -490,6 +498,29 @@ class MotionPriorConfig:
     scale_velocity_sigma_mps: float = 0.01
     """Std of one interval's inertial velocity increment in the scale alignment (ours)."""
 
+    gravity_window_s: float = 2.0
+    """Window [s] of the accelerometer's gravity measurement at each frame (ours): the specific
+    force, rotated by the gyroscope into the frame's IMU frame and integrated over the window,
+    equals R_iw (dv_w - g_w T); with the velocity change dv_w from the prior's velocities it gives
+    gravity in the IMU frame, walking accelerations included (``measured_gravity_cam``): exact
+    with exact poses, 0.22 deg median on the hall runs (the tracked velocities' error). Shorter
+    windows (from 0.5 s, the start of a run) are used until this much IMU data is there."""
+
+    gravity_from_window: bool = False
+    """Re-measure the map's gravity once the first ``gravity_window_s`` of tracked IMU data exist
+    (ours): the specific force of that window, chained by the gyroscope into the first frame's
+    IMU frame (whose orientation is exact: it defines the map), minus the velocity change gives
+    gravity in the map frame without assuming a still start (a hand-held start sways: the
+    accelerometer mean of its first 0.5 s is ~0.8 deg off on the hall datasets). Replaces the
+    ``gravity_init`` estimate and keeps ``gravity_refine_frames``' alignment from changing it
+    (the alignment still sets the velocity). Needs a first gravity (``accel_mean`` or ``known``)
+    and a gyroscope from the first interval on; otherwise it stays off for the run."""
+
+    tilt_correction_gain: float = 0.0
+    """Fraction of the measured tilt error (roll/pitch of the predicted orientation against the
+    accelerometer's gravity, ``gravity_window_s``) removed from each IMU prediction (ours, a
+    complementary filter as in AHRS; 0 = off, gyro integration only)."""
+
     velocity_smoothing_aligned: float = 0.2
     """``velocity_smoothing`` once gravity has been refined by the visual-inertial alignment
     (ours): with a good gravity the inertial propagation is the better velocity; the finite
@@ -667,10 +698,16 @@ def _validate(obj: Any, prefix: str) -> None:
             raise ConfigError(f"{prefix}window_size: must be >= 1, got {obj.window_size}")
         if obj.coarse_factor < 1:
             raise ConfigError(f"{prefix}coarse_factor: must be >= 1, got {obj.coarse_factor}")
-        for name in ("lambda_color", "lambda_ssim", "lambda_depth", "lambda_depth_metric"):
+        for name in ("lambda_color", "lambda_ssim", "lambda_depth", "lambda_depth_metric", "lambda_gravity"):
             v = getattr(obj, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{prefix}{name}: must be a finite number >= 0, got {v!r}")
+    if isinstance(obj, MotionPriorConfig):
+        if not (math.isfinite(obj.gravity_window_s) and obj.gravity_window_s >= 0.5):
+            raise ConfigError(f"{prefix}gravity_window_s: must be a finite number >= 0.5 (seconds), "
+                              f"got {obj.gravity_window_s!r}")
+        if not (math.isfinite(obj.tilt_correction_gain) and 0.0 <= obj.tilt_correction_gain <= 1.0):
+            raise ConfigError(f"{prefix}tilt_correction_gain: must be in [0, 1], got {obj.tilt_correction_gain!r}")
     if isinstance(obj, TrackingConfig):
         if obj.downscale < 1:
             raise ConfigError(f"{prefix}downscale: must be >= 1, got {obj.downscale}")

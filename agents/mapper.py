@@ -49,6 +49,9 @@ class Keyframe:
     confidence: np.ndarray | None = None
     depth_scale: float = 1.0
     """Factor the depth estimate was multiplied by to match the map (``mapping.align_depth_scale``)."""
+    gravity_cam: np.ndarray | None = None
+    """Unit gravity direction [3] in this camera's frame measured by the IMU, or None
+    (``mapping.lambda_gravity``)."""
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     def targets(self, factor: int = 1):
@@ -193,6 +196,8 @@ class Mapper:
         self._opt = None
         self._dstats = None
         self.scene_extent = 1.0
+        self.gravity_world: np.ndarray | None = None
+        """Unit gravity direction [3] in the map frame (the agent sets it from its IMU prior)."""
         self._render_bias: list[float] = []
 
     # ---------------------------------------------------------------- helpers
@@ -337,6 +342,19 @@ class Mapper:
             loss = loss + c.lambda_depth_metric * r.abs().mean()
         return loss
 
+    def _gravity_term(self, kf: Keyframe, phi: torch.Tensor) -> torch.Tensor:
+        """|R_cw' g_w - u_c|^2 (~ the squared tilt error in rad^2) of a keyframe whose rotation is
+        refined by ``phi`` (R_cw' = exp(phi) R_cw); 0 without a measurement or a map gravity."""
+        g_w, u = self.gravity_world, kf.gravity_cam
+        if g_w is None or u is None:
+            return phi.sum() * 0.0
+        v = torch.as_tensor(se3_inverse(kf.T_world_cam)[:3, :3] @ g_w, dtype=phi.dtype)
+        # exp(phi) v to second order: BA refines a rotation by well under 0.1 rad per window
+        pv = torch.linalg.cross(phi, v)
+        est = v + pv + 0.5 * torch.linalg.cross(phi, pv)
+        r = est - torch.as_tensor(u, dtype=phi.dtype)
+        return (r * r).sum()
+
     def _view_grad_norm(self, T_world_cam: np.ndarray, intr: CameraIntrinsics | None = None) -> torch.Tensor:
         """||dL/d mean2d|| per Gaussian (NDC units) recovered from dL/d means through the projection."""
         g = self.gmap.means.grad
@@ -403,6 +421,8 @@ class Mapper:
             intr = intr_c if coarse else self.intr
             out = self._render(kf.T_world_cam, intr, pose_delta=delta)
             loss = self._loss(out, kf, c.coarse_factor if coarse else 1)
+            if pp is not None and c.lambda_gravity > 0:
+                loss = loss + c.lambda_gravity * self._gravity_term(kf, pp[1])
             loss.backward()
             for prm in self.gmap.parameters().values():
                 if prm.grad is not None:

@@ -119,6 +119,18 @@ class ImuPrior:
         self._hist: list[tuple[float, np.ndarray]] = []  # tracked T_world_imu
         self._last_sample: tuple[np.ndarray, np.ndarray | None] | None = None
         self._pending: dict | None = None
+        # gravity measurement (``measured_gravity_cam``): per tracked interval (dt, dR gyro rotation,
+        # dV specific-force integral in the interval's start frame, velocity at its start)
+        self._grav_win: list[tuple[float, np.ndarray, np.ndarray, np.ndarray]] = []
+        self._g_meas_imu: np.ndarray | None = None  # unit gravity in the IMU frame, last tracked frame
+        self._g0_win: list[tuple] | None = [] if self.cfg.gravity_from_window else None
+        self.gravity_window_estimate: dict | None = None
+        """``gravity_from_window``'s result: the change of the map gravity [deg] and the window [s]."""
+        self.measured_gravity_cam: np.ndarray | None = None
+        """Unit gravity direction in the camera frame of the frame just predicted, measured by the
+        accelerometer over ``gravity_window_s`` (None until 0.5 s of tracked IMU data exist)."""
+        self.tilt_correction_rad: float = 0.0
+        """Angle of the tilt correction applied to the last prediction (``tilt_correction_gain``)."""
 
     # ------------------------------------------------------------ state
 
@@ -202,7 +214,8 @@ class ImuPrior:
     # ------------------------------------------------------------ gravity
 
     def _accumulate_gravity(self, knots, Rs: list[np.ndarray]) -> None:
-        if self._grav_done or self.cfg.gravity_init != "accel_mean":
+        if self._grav_done or self.cfg.gravity_init != "accel_mean" or (
+                self.gravity_window_estimate is not None and self.gravity_window_estimate.get("applied")):
             return
         T, A, _, _ = knots
         if self._grav_t0 is None:
@@ -254,6 +267,8 @@ class ImuPrior:
             return
         x, *_ = np.linalg.lstsq(*self._vi_system(self._align, with_scale=False), rcond=None)
         g = x[-3:]
+        if self.gravity_window_estimate is not None and self.gravity_window_estimate.get("applied"):
+            g = self.gravity_w  # ``gravity_from_window`` measured it already (and better)
         if np.linalg.norm(g) > 1e-3:
             self.gravity_w = g / np.linalg.norm(g) * self.cfg.gravity_magnitude
             self.v_world = x[3 * m:3 * m + 3]
@@ -299,6 +314,62 @@ class ImuPrior:
             self._scale_pending = s_hat
             self.v_world = x[3 * m:3 * m + 3].copy()  # metric already
 
+    def _measure_gravity(self) -> np.ndarray | None:
+        """Unit gravity in the IMU frame at the last tracked frame from the window's intervals.
+
+        Chaining the gyro's interval rotations into the last frame's IMU frame, the specific-force
+        integral S = sum_i C_i dV_i equals R_iw (v_end - v_start - g_w T) exactly (no assumption
+        that the walk is unaccelerated), so g_i = (R_iw dv_w - S) / T. Only the velocity change
+        comes from tracking: a 3 cm/s error over 2 s tilts the measurement by 0.09 deg. Rejected
+        when |g_i| is more than 10 % off ``gravity_magnitude`` (a velocity jump, a tracking failure)."""
+        win = self._grav_win
+        T_win = sum(w[0] for w in win)
+        if not win or T_win < 0.5 - 1e-9 or self.v_world is None or self.T_world_imu is None:
+            return None
+        C = np.eye(3)
+        S = np.zeros(3)
+        for dt, dR, dV, _ in reversed(win):
+            C = C @ dR.T
+            S += C @ dV
+        dv_w = self.v_world - win[0][3]
+        g_i = (self.T_world_imu[:3, :3].T @ dv_w - S) / T_win
+        n = float(np.linalg.norm(g_i))
+        if not np.isfinite(n) or abs(n - self.cfg.gravity_magnitude) > 0.1 * self.cfg.gravity_magnitude:
+            return None
+        return g_i / n
+
+    def _measure_map_gravity(self, pend: dict, dt: float, v_start: np.ndarray | None) -> None:
+        """``gravity_from_window``: collect intervals from the first frame; once they span
+        ``gravity_window_s``, g_i0 = (R_i0w dv_w - S_0) / T with S_0 the specific-force integral
+        chained by the gyro into the first interval's start frame (the map's first IMU pose)."""
+        win = self._g0_win
+        if not pend["has_gyro"] or self.gravity_w is None:
+            self._g0_win = None  # no gyro to chain with, or nothing to re-measure
+            return
+        if v_start is None:
+            v_start = self.v_world - pend["V"]  # velocity at the first frame from the first interval
+        win.append((dt, pend["R0"].T @ pend["R1"], pend["dV"].copy(), v_start.copy(), pend["R0"].copy()))
+        T_win = sum(w[0] for w in win)
+        if T_win < self.cfg.gravity_window_s - 1e-9:
+            return
+        self._g0_win = None
+        C = np.eye(3)
+        S = np.zeros(3)
+        for dt_i, dR, dV, _, _ in win:
+            S += C @ dV
+            C = C @ dR
+        R_w_i0 = win[0][4]
+        g_i0 = (R_w_i0.T @ (self.v_world - win[0][3]) - S) / T_win
+        n = float(np.linalg.norm(g_i0))
+        if not np.isfinite(n) or abs(n - self.cfg.gravity_magnitude) > 0.1 * self.cfg.gravity_magnitude:
+            self.gravity_window_estimate = {"applied": False, "magnitude": n, "window_s": T_win}
+            return
+        g_new = R_w_i0 @ g_i0 / n * self.cfg.gravity_magnitude
+        change = float(np.degrees(np.arccos(np.clip(g_new @ self.gravity_w / (
+            np.linalg.norm(g_new) * np.linalg.norm(self.gravity_w)), -1.0, 1.0))))
+        self.gravity_w = g_new
+        self.gravity_window_estimate = {"applied": True, "change_deg": change, "magnitude": n, "window_s": T_win}
+
     def take_scale_correction(self) -> float | None:
         """The map scale factor to apply now (once), or None. The caller rescales its map and
         trajectory by it and calls :meth:`rescale`."""
@@ -308,6 +379,8 @@ class ImuPrior:
     def rescale(self, s: float, T_world_cam: np.ndarray) -> None:
         """The world was scaled by ``s`` about its origin; ``T_world_cam`` is the last tracked
         camera pose after the scaling. Velocity was set metric by the estimate."""
+        self._grav_win, self._g_meas_imu = [], None  # its velocities are in the old scale
+        self._g0_win = None  # the same for the map-gravity window (not restarted: it must begin at frame 0)
         if self.T_world_imu is None:
             return
         self.T_world_imu = np.asarray(T_world_cam, dtype=np.float64) @ self.T_cam_imu
@@ -364,8 +437,23 @@ class ImuPrior:
             P, V = np.zeros(3), np.zeros(3)
         v0 = self.v_world if self.v_world is not None else np.zeros(3)
         p1 = self.T_world_imu[:3, 3] + v0 * dt + P
+        R1_pred = R1
+        self.measured_gravity_cam = None
+        self.tilt_correction_rad = 0.0
+        if self._g_meas_imu is not None and knots[3]:
+            g_i = (R0.T @ R1).T @ self._g_meas_imu  # carried into this frame by the gyro
+            self.measured_gravity_cam = self.T_cam_imu[:3, :3] @ g_i
+            if self.cfg.tilt_correction_gain > 0 and self.gravity_w is not None:
+                # rotate the prediction so that its gravity direction moves towards the measured one
+                m_w = R1 @ g_i
+                g_w = self.gravity_w / np.linalg.norm(self.gravity_w)
+                axis = np.cross(m_w, g_w)
+                ang = float(np.arctan2(np.linalg.norm(axis), float(m_w @ g_w)))
+                if ang > 1e-12:
+                    R1_pred = so3_exp(axis / np.linalg.norm(axis) * ang * self.cfg.tilt_correction_gain) @ R1
+                    self.tilt_correction_rad = ang * self.cfg.tilt_correction_gain
         T_pred = np.eye(4)
-        T_pred[:3, :3] = R1
+        T_pred[:3, :3] = R1_pred
         T_pred[:3, 3] = p1
         self._pending = dict(t=frame.t, dt=dt, P=P, V=V, R1=R1, dP=dP, dV=dV, R0=R0.copy(),
                              p0=self.T_world_imu[:3, 3].copy(), has_gyro=knots[3])
@@ -401,6 +489,7 @@ class ImuPrior:
             self._scale_rows.append((dt, pend["R0"], p0, p1, pend["dP"], pend["dV"]))
         if self.gravity_w is None:
             a = 1.0  # without gravity the inertial propagation is meaningless
+        v_start = self.v_world
         self.v_world = a * v_fd + (1.0 - a) * v_in
         if self.cfg.estimate_gyro_bias and pend["has_gyro"]:
             delta = so3_log(pend["R1"].T @ T_wi[:3, :3])  # imu frame, pred -> tracked
@@ -408,6 +497,15 @@ class ImuPrior:
         self.t = float(t)
         self.T_world_imu = T_wi
         self._hist = (self._hist + [(self.t, T_wi.copy())])[-2:]
+        if self._g0_win is not None:
+            self._measure_map_gravity(pend, dt, v_start)
+        if pend["has_gyro"] and v_start is not None and self.gravity_w is not None:
+            self._grav_win.append((dt, pend["R0"].T @ pend["R1"], pend["dV"].copy(), v_start.copy()))
+            while len(self._grav_win) > 1 and sum(w[0] for w in self._grav_win[1:]) >= self.cfg.gravity_window_s - 1e-9:
+                self._grav_win.pop(0)
+            self._g_meas_imu = self._measure_gravity()
+        else:
+            self._grav_win, self._g_meas_imu = [], None
         if collecting:
             n = len(self._align)
             if self.cfg.gravity_init == "tracked" and self.gravity_w is None and n >= 5:

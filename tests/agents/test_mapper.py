@@ -1,6 +1,7 @@
 """Mapper: first-keyframe seeding and the sliding-window optimisation lower the photometric loss."""
 
 import numpy as np
+import pytest
 import torch
 
 from agents.config import MappingConfig
@@ -99,3 +100,71 @@ def test_planar_depth_option_switches_the_mappers_depth_reads():
     e, p = m_e.render(T), m_p.render(T)
     assert torch.equal(p.depth, ref.depth) and torch.equal(p.color, e.color)
     assert not torch.equal(p.depth, e.depth)
+
+
+def test_gravity_term_is_the_squared_tilt_and_its_gradient_levels_the_keyframe():
+    """``lambda_gravity``: |exp(phi) R_cw g_w - u|^2 equals (2 sin(theta / 2))^2 for a keyframe
+    tilted by theta against its measured gravity u; gradient steps on phi remove the tilt and
+    leave the rotation about gravity alone; no measurement (or no map gravity) -> 0."""
+    from cgsim.geometry import so3_exp
+
+    m = Mapper(MappingConfig(lambda_gravity=100.0), INTR, seed=0)
+    g_w = np.array([0.0, 1.0, 0.0])  # OpenCV camera: y down
+    theta = np.deg2rad(2.0)
+    kf = Keyframe(0, 0.0, np.eye(4), np.zeros((48, 64, 3), np.uint8), np.ones((48, 64), np.float32))
+    kf.T_world_cam = np.eye(4)
+    kf.T_world_cam[:3, :3] = so3_exp(np.array([theta, 0.0, 0.0]))  # pitched about the camera x axis
+    kf.gravity_cam = g_w.copy()                                      # the IMU says: level
+    phi = torch.zeros(3, dtype=torch.float64, requires_grad=True)
+    assert float(m._gravity_term(kf, phi).detach()) == 0.0            # no map gravity yet
+    m.gravity_world = g_w
+    val = m._gravity_term(kf, phi).detach()
+    assert float(val) == pytest.approx((2 * np.sin(theta / 2)) ** 2, rel=1e-9)
+    with torch.no_grad():
+        for _ in range(200):
+            phi.grad = None
+            with torch.enable_grad():
+                m._gravity_term(kf, phi).backward()
+            phi -= 0.5 * phi.grad
+    assert float(m._gravity_term(kf, phi).detach()) < 1e-3 * float(val)
+    assert float(phi[0].detach()) == pytest.approx(theta, rel=0.05)  # undoes the pitch
+    assert abs(float(phi[1].detach())) < 1e-9        # yaw about gravity: unobservable
+    kf.gravity_cam = None
+    assert float(m._gravity_term(kf, phi).detach()) == 0.0
+
+
+def test_gravity_weight_is_validated_by_name():
+    from agents.config import ConfigError, from_dict
+
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ConfigError, match="lambda_gravity"):
+            from_dict(MappingConfig, {"lambda_gravity": bad})
+
+
+def test_local_ba_with_the_gravity_term_turns_a_keyframe_to_its_measured_gravity():
+    """Wiring: in ``optimize`` the term acts on the refined keyframe's rotation (not on the oldest,
+    fixed one): the IMU says keyframe 1 is pitched by 1 deg more than its pose; with
+    ``lambda_gravity`` its BA rotation follows, without the term the photometric fit keeps it."""
+    from cgsim.geometry import so3_exp
+
+    torch.set_flush_denormal(True)
+    g = textured_room()
+    g_w = np.array([0.0, 1.0, 0.0])
+
+    def tilt_after(lam):
+        kfs = _views(g, [np.eye(4), se3_exp(np.array([0.05, 0, 0.02, 0, -0.05, 0]))])
+        m = Mapper(MappingConfig(iterations_per_keyframe=0, lambda_gravity=lam), INTR, seed=0)
+        m.gravity_world = g_w
+        R_cw1 = kfs[1].T_world_cam[:3, :3].T
+        kfs[0].gravity_cam = kfs[0].T_world_cam[:3, :3].T @ g_w
+        kfs[1].gravity_cam = so3_exp(np.array([np.deg2rad(1.0), 0.0, 0.0])) @ R_cw1 @ g_w
+        m.add_keyframe(kfs[0], optimize=False)
+        m.add_keyframe(kfs[1], optimize=False)
+        m.optimize(30)
+        np.testing.assert_array_equal(m.keyframes[0].T_world_cam, np.eye(4))
+        u_est = m.keyframes[1].T_world_cam[:3, :3].T @ g_w
+        return np.degrees(np.arccos(np.clip(u_est @ kfs[1].gravity_cam, -1, 1)))
+
+    free, held = tilt_after(0.0), tilt_after(1e4)
+    assert free > 0.8, free
+    assert held < 0.5 * free, (free, held)

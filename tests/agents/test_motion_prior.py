@@ -152,3 +152,108 @@ def test_scale_init_is_off_by_default():
 def test_scale_init_rejects_bad_settings_at_construction(bad):
     with pytest.raises(ValueError, match="motion_prior.scale_"):
         ImuPrior(T_CAM_IMU, MotionPriorConfig(scale_init=True, **bad))
+
+
+def _run_exact(cfg, n_frames, fps=20.0, tilt_last_deg=0.0):
+    """Feed exact poses to an ImuPrior for ``n_frames`` frames; the last update can be tilted
+    about a horizontal axis by ``tilt_last_deg``. Returns (prior, t_last)."""
+    prior = ImuPrior(T_CAM_IMU, cfg)
+    prev_t = -0.5
+    t = 0.0
+    for i, t in enumerate(np.arange(0, n_frames) / fps):
+        prior.predict(Frame(i, t, np.zeros((2, 2, 3), np.uint8), _imu(prev_t, t)))
+        prev_t = t
+        T = _cam_pose_in_map(t)
+        if i == n_frames - 1 and tilt_last_deg:
+            T = T.copy()
+            g_map = se3_inverse(T_W0)[:3, :3] @ G_WORLD
+            axis = np.cross(g_map, [1.0, 0.0, 0.0])  # horizontal: a pure tilt, no yaw
+            T[:3, :3] = so3_exp(axis / np.linalg.norm(axis) * np.deg2rad(tilt_last_deg)) @ T[:3, :3]
+        prior.update(T, t)
+    return prior, t
+
+
+def _true_gravity_in_cam(t):
+    g_map = se3_inverse(T_W0)[:3, :3] @ G_WORLD
+    g_c = se3_inverse(_cam_pose_in_map(t))[:3, :3] @ g_map
+    return g_c / np.linalg.norm(g_c)
+
+
+def _angle_deg(a, b):
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+
+def test_measured_gravity_matches_the_true_gravity_in_each_camera():
+    """The walk accelerates (up to 0.5 m/s^2, degrees of apparent tilt if ignored); the window
+    formula removes it with the velocity change, so with exact poses (and gravity, hence exact
+    velocities) the direction is exact. None before 0.5 s of tracked IMU."""
+    fps = 20.0
+    g_map = se3_inverse(T_W0)[:3, :3] @ G_WORLD
+    prior = ImuPrior(T_CAM_IMU, MotionPriorConfig(gravity_window_s=1.0, gravity_init="known",
+                                                  gravity_cam0=tuple(g_map)))
+    prev_t = -0.5
+    errs, naive = [], []
+    for i, t in enumerate(np.arange(0, 50) / fps):
+        f = Frame(i, t, np.zeros((2, 2, 3), np.uint8), _imu(prev_t, t))
+        prev_t = t
+        prior.predict(f)
+        if t < 0.5:
+            assert prior.measured_gravity_cam is None
+        elif prior.measured_gravity_cam is not None:
+            errs.append(_angle_deg(prior.measured_gravity_cam, _true_gravity_in_cam(t)))
+            # the accelerometer alone (no velocity change): walking acceleration reads as tilt
+            f_c = T_CAM_IMU[:3, :3] @ f.imu.accel[-1]
+            naive.append(_angle_deg(-f_c, _true_gravity_in_cam(t)))
+        prior.update(_cam_pose_in_map(t), t)
+    assert len(errs) >= 35
+    assert max(errs) < 0.01, errs
+    assert np.mean(naive) > 1.0
+
+
+def test_gravity_from_window_corrects_a_swaying_start():
+    """accel_mean assumes a still start; this one moves, so its gravity is ~2 deg off. The window
+    re-measurement chained into the first frame is exact to the velocities' accuracy, and those
+    carry the first gravity's error (0.08 deg here with a 3-s window)."""
+    g_true = se3_inverse(T_W0)[:3, :3] @ G_WORLD
+    before, _ = _run_exact(MotionPriorConfig(gravity_refine_frames=0), 61)
+    after, _ = _run_exact(MotionPriorConfig(gravity_refine_frames=0, gravity_from_window=True,
+                                            gravity_window_s=3.0), 61)
+    assert _angle_deg(before.gravity_w, g_true) > 1.0
+    assert after.gravity_window_estimate["applied"]
+    assert _angle_deg(after.gravity_w, g_true) < min(0.3, 0.2 * _angle_deg(before.gravity_w, g_true))
+    assert np.linalg.norm(after.gravity_w) == pytest.approx(9.81)
+    off, _ = _run_exact(MotionPriorConfig(), 21)
+    assert off.gravity_window_estimate is None
+    # the 15-frame alignment runs after the window (0.75 s < 1 s) and must not replace it
+    kept, _ = _run_exact(MotionPriorConfig(gravity_from_window=True, gravity_window_s=0.5), 21)
+    assert kept.gravity_window_estimate["applied"]
+    g_win = kept.gravity_window_estimate
+    assert _angle_deg(kept.gravity_w, g_true) < _angle_deg(before.gravity_w, g_true), g_win
+
+
+@pytest.mark.parametrize("gain", [0.0, 1.0])
+def test_tilt_correction_removes_a_tilted_last_pose(gain):
+    """The last tracked pose is tilted by 1 deg; with gain 1 the next prediction is levelled
+    to the accelerometer's gravity, with gain 0 it keeps the tilt (gyro integration only)."""
+    cfg = MotionPriorConfig(gravity_init="known", gravity_cam0=tuple(se3_inverse(T_W0)[:3, :3] @ G_WORLD),
+                            gravity_window_s=1.0, tilt_correction_gain=gain, estimate_gyro_bias=False)
+    prior, t = _run_exact(cfg, 30, tilt_last_deg=1.0)
+    t1 = t + 0.05
+    T_pred = prior.predict(Frame(30, t1, np.zeros((2, 2, 3), np.uint8), _imu(t, t1)))
+    g_map = se3_inverse(T_W0)[:3, :3] @ G_WORLD
+    tilt_pred = _angle_deg(T_pred[:3, :3].T @ g_map, _true_gravity_in_cam(t1))
+    if gain == 0.0:
+        assert tilt_pred == pytest.approx(1.0, abs=0.1)
+        assert prior.tilt_correction_rad == 0.0
+    else:
+        assert tilt_pred < 0.1
+        assert np.degrees(prior.tilt_correction_rad) == pytest.approx(1.0, abs=0.1)
+
+
+@pytest.mark.parametrize("bad", [dict(gravity_window_s=0.2), dict(gravity_window_s=float("inf")),
+                                 dict(tilt_correction_gain=-0.1), dict(tilt_correction_gain=1.5)])
+def test_gravity_settings_are_validated_by_name(bad):
+    from agents.config import ConfigError, from_dict
+
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        from_dict(MotionPriorConfig, bad)
