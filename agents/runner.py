@@ -31,7 +31,7 @@ def _peak_rss_mib() -> float:
 
 def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray | None = None) -> dict:
     """ATE RMSE [m] with SE(3), Sim(3) and first-pose ('origin') alignment (cgsim.eval)."""
-    from cgsim.eval import ate, ate_breakdown
+    from cgsim.eval import ate, ate_breakdown, rotation_breakdown
 
     T_est = np.asarray(T_est)
     T_ref = np.asarray(T_ref)
@@ -40,7 +40,7 @@ def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray 
     out = {}
     if len(T_est) < 3:
         return {"ate_rmse_m": float("nan"), "ate_rmse_sim3_m": float("nan"), "ate_rmse_origin_m": float("nan"),
-                "sim3_scale": float("nan"), "ate_breakdown_sim3": None}
+                "sim3_scale": float("nan"), "ate_breakdown_sim3": None, "rotation_breakdown_origin": None}
     out["ate_rmse_m"] = float(ate(T_est, T_ref, align="se3").rmse)
     r = ate(T_est, T_ref, align="sim3")
     out["ate_rmse_sim3_m"] = float(r.rmse)
@@ -52,6 +52,13 @@ def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray 
         out["ate_breakdown_sim3"] = ate_breakdown(T_est, T_ref, align="sim3").to_dict()
     except Exception as e:
         out["ate_breakdown_sim3"] = {"error": str(e)}
+    # orientation drift from the first pose (the map frame): tilt against gravity (z-up) and
+    # heading. Not after the SE(3) fit: on a straight walk the position fit's own roll/pitch
+    # choice would dominate the tilt (hall fast-straight: 2.1 deg RMS vs 0.7 from the start)
+    try:
+        out["rotation_breakdown_origin"] = rotation_breakdown(T_est, T_ref, align="origin").to_dict()
+    except Exception as e:
+        out["rotation_breakdown_origin"] = {"error": str(e)}
     return out
 
 

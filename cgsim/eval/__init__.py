@@ -1,6 +1,6 @@
 """Scoring any run against simulator ground truth.
 
-- :mod:`cgsim.eval.trajectory`: ``associate``, ``ate``, ``rpe``, ``align_trajectory`` (evo-compatible), ``ate_breakdown``
+- :mod:`cgsim.eval.trajectory`: ``associate``, ``ate``, ``rpe``, ``align_trajectory`` (evo-compatible), ``ate_breakdown``, ``rotation_breakdown``
 - :mod:`cgsim.eval.image`: ``psnr``, ``ssim``
 - :mod:`cgsim.eval.lpips`: ``compute_lpips`` from local weights only, else ``None`` + reason
 - :mod:`cgsim.eval.depth`: ``depth_l1``, ``abs_rel``, ``delta_accuracy``, ``rmse``, ``depth_metrics``
@@ -20,7 +20,7 @@ _EXPORTS = {
     "trajectory": (
         "ALIGN_MODES", "AssociationError", "AteBreakdown", "AteResult", "RpeResult", "align_trajectory",
         "alignment_transform", "apply_alignment", "associate", "ate", "ate_breakdown", "evaluate_ate", "rpe",
-        "rpe_pairs",
+        "rpe_pairs", "RotationBreakdown", "rotation_breakdown",
     ),
     "image": ("psnr", "ssim", "ssim_map", "gaussian_window_1d"),
     "depth": (

@@ -23,7 +23,7 @@ from typing import Literal
 
 import numpy as np
 
-from cgsim.geometry import se3_inverse, so3_log, umeyama_alignment
+from cgsim.geometry import rotmat_to_quat, se3_inverse, so3_log, umeyama_alignment
 
 AlignMode = Literal["se3", "sim3", "origin", "none"]
 ALIGN_MODES: tuple[str, ...] = ("se3", "sim3", "origin", "none")
@@ -586,10 +586,57 @@ def ate_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "sim3
                         local_scale=np.asarray(scales), window=w)
 
 
+@dataclass(frozen=True)
+class RotationBreakdown:
+    """Where an aligned trajectory's orientation error lies. Degrees over the poses.
+
+    ``tilt``: the angle between the estimated and the reference "up" seen from the camera
+    (roll and pitch against gravity: what an accelerometer observes); ``heading``: the rest, the
+    rotation about ``up`` (yaw: what it cannot observe). A rotation error about a horizontal axis
+    is all tilt, one about ``up`` all heading.
+    """
+
+    align: str
+    tilt_rmse: float
+    tilt_max: float
+    heading_rmse: float
+    heading_max: float
+
+    def to_dict(self) -> dict:
+        return {"align": self.align, "tilt_rmse_deg": self.tilt_rmse, "tilt_max_deg": self.tilt_max,
+                "heading_rmse_deg": self.heading_rmse, "heading_max_deg": self.heading_max}
+
+
+def rotation_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "se3",
+                       up=(0.0, 0.0, 1.0)) -> RotationBreakdown:
+    """Split the orientation error after alignment into tilt (against ``up``) and heading.
+
+    T_est, T_ref: associated [N, 4, 4] ``T_world_cam`` (as :func:`ate`); ``up``: the reference
+    world's up axis (cgsim's worlds are z-up). The error rotation of pose i, dR = R_est R_ref^T
+    in the reference world, is split swing-twist about ``up``: the twist angle is the heading
+    error, and the swing angle (that of dR up against up) the tilt error.
+    """
+    up = np.asarray(up, dtype=np.float64).reshape(-1)
+    if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
+        raise ValueError(f"rotation_breakdown: up must be a finite non-zero 3-vector, got {up!r}")
+    up = up / np.linalg.norm(up)
+    T_al, _, _ = align_trajectory(T_est, T_ref, align)
+    R_ref = np.asarray(T_ref, dtype=np.float64)[:, :3, :3]
+    dR = T_al[:, :3, :3] @ np.transpose(R_ref, (0, 2, 1))
+    tilt = np.degrees(np.arccos(np.clip((dR @ up) @ up, -1.0, 1.0)))
+    q = rotmat_to_quat(dR)  # (w, x, y, z)
+    twist = 2.0 * np.arctan2(q[:, 1:] @ up, q[:, 0])
+    heading = np.degrees(np.abs((twist + np.pi) % (2.0 * np.pi) - np.pi))
+    rms = (lambda x: float(np.sqrt(np.mean(x * x))))
+    return RotationBreakdown(align=align, tilt_rmse=rms(tilt), tilt_max=float(tilt.max()),
+                             heading_rmse=rms(heading), heading_max=float(heading.max()))
+
+
 __all__ = [
     "ALIGN_MODES",
     "AssociationError",
     "AteBreakdown",
+    "RotationBreakdown",
     "AteResult",
     "RpeResult",
     "align_trajectory",
@@ -599,6 +646,7 @@ __all__ = [
     "ate",
     "ate_breakdown",
     "evaluate_ate",
+    "rotation_breakdown",
     "rpe",
     "rpe_pairs",
 ]

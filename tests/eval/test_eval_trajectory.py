@@ -444,3 +444,53 @@ def test_ate_breakdown_rejects_bad_arguments():
     static[:, 0, 3] = np.random.default_rng(0).normal(0, 1e-5, 30)
     b = ate_breakdown(static + 0.0, static, align="origin")
     assert b.local_scale.size == 0 and np.isnan(b.to_dict()["local_scale_median"])
+
+
+def _turned(ref, axis, angles_deg):
+    """ref with each pose's orientation turned in the world by angle_i about ``axis`` (positions kept)."""
+    out = ref.copy()
+    a = np.asarray(axis, float) / np.linalg.norm(axis)
+    for i, ang in enumerate(angles_deg):
+        out[i, :3, :3] = so3_exp(a * np.deg2rad(ang)) @ ref[i, :3, :3]
+    return out
+
+
+def test_rotation_breakdown_splits_tilt_from_heading():
+    """Positions equal the reference, so the SE(3) fit is the identity and the injected
+    orientation errors are measured as they are: a turn about a horizontal axis is all tilt,
+    one about up all heading, and both together add up on the sphere."""
+    from cgsim.eval.trajectory import rotation_breakdown
+
+    ref = _line()
+    # cameras looking along +x (OpenCV: z forward, y down), so the error is not trivially axis-aligned
+    look = np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])
+    ref[:, :3, :3] = look
+    n = len(ref)
+    ramp = np.linspace(0.0, 2.0, n)                              # a drift growing to 2 deg
+    pitch = rotation_breakdown(_turned(ref, (0, 1, 0), ramp), ref)
+    assert pitch.tilt_rmse == pytest.approx(np.sqrt(np.mean(ramp ** 2)), rel=1e-6)
+    assert pitch.tilt_max == pytest.approx(2.0, rel=1e-6) and pitch.heading_max < 1e-6
+    yaw = rotation_breakdown(_turned(ref, (0, 0, 1), -ramp), ref)
+    assert yaw.heading_rmse == pytest.approx(np.sqrt(np.mean(ramp ** 2)), rel=1e-6)
+    assert yaw.tilt_max < 1e-6
+    both = rotation_breakdown(_turned(_turned(ref, (1, 0, 0), ramp), (0, 0, 1), ramp), ref)
+    assert both.tilt_max == pytest.approx(2.0, rel=1e-3) and both.heading_max == pytest.approx(2.0, rel=1e-3)
+    # a y-up world: the same pitch is still tilt
+    flip = np.diag([1.0, 0.0, 0.0, 1.0]) + np.array([[0, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 0]])
+    p2 = rotation_breakdown(flip @ _turned(ref, (0, 1, 0), ramp), flip @ ref, up=(0, 1, 0))
+    assert p2.tilt_rmse == pytest.approx(pitch.tilt_rmse, rel=1e-6) and p2.heading_max < 1e-6
+    d = pitch.to_dict()
+    assert d["align"] == "se3" and d["tilt_max_deg"] == pytest.approx(2.0, rel=1e-6)
+    with pytest.raises(ValueError, match="up"):
+        rotation_breakdown(ref, ref, up=(0, 0, 0))
+
+
+def test_run_metrics_carry_the_rotation_breakdown():
+    from agents.runner import evaluate_trajectory
+
+    ref = _line()
+    est = _turned(ref, (0, 1, 0), np.linspace(0.0, 1.0, len(ref)))
+    m = evaluate_trajectory(est, ref)
+    assert m["rotation_breakdown_origin"]["align"] == "origin"
+    assert m["rotation_breakdown_origin"]["tilt_max_deg"] == pytest.approx(1.0, rel=1e-6)
+    assert evaluate_trajectory(est[:2], ref[:2])["rotation_breakdown_origin"] is None
