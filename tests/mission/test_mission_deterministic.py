@@ -49,6 +49,8 @@ def test_metrics_schema(tiny_runs):
             assert isinstance(a[k], float) and math.isfinite(a[k]), (name, k)
         assert a["frames"] == 11 and a["keyframes"] >= 2
         assert set(a["rpe"]) >= {"trans_rmse_m", "rot_rmse_deg"}
+        assert math.isfinite(a["rotation_breakdown_origin"]["tilt_rmse_deg"]), name
+        assert a["ate_breakdown_sim3"]["align"] == "sim3", name
         assert a["bytes_up"] > a["submap_bytes"] > 0 and a["bytes_down"] > 0 and a["bytes_up_per_s"] > 0
         assert a["uploaded"] is True and a["encodings_sent"] == a["keyframes"]
         assert a["remote_encodings"] >= 1  # the other agent's keyframes, relayed by the server
