@@ -31,7 +31,7 @@ def _peak_rss_mib() -> float:
 
 def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray | None = None) -> dict:
     """ATE RMSE [m] with SE(3), Sim(3) and first-pose ('origin') alignment (cgsim.eval)."""
-    from cgsim.eval import ate, ate_breakdown, rotation_breakdown
+    from cgsim.eval import ate, trajectory_diagnostics
 
     T_est = np.asarray(T_est)
     T_ref = np.asarray(T_ref)
@@ -46,19 +46,8 @@ def evaluate_trajectory(T_est: np.ndarray, T_ref: np.ndarray, valid: np.ndarray 
     out["ate_rmse_sim3_m"] = float(r.rmse)
     out["sim3_scale"] = float(getattr(r, "scale", float("nan")))
     out["ate_rmse_origin_m"] = float(ate(T_est, T_ref, align="origin").rmse)
-    # where the Sim(3) residual lies (along / lateral / vertical) and the scale per 10 poses
-    # (1 s at 10 Hz); cgsim's worlds are z-up, a TUM world's up is unknown (reported anyway)
-    try:  # a diagnostic: it must not cost the run the ATE numbers above
-        out["ate_breakdown_sim3"] = ate_breakdown(T_est, T_ref, align="sim3").to_dict()
-    except Exception as e:
-        out["ate_breakdown_sim3"] = {"error": str(e)}
-    # orientation drift from the first pose (the map frame): tilt against gravity (z-up) and
-    # heading. Not after the SE(3) fit: on a straight walk the position fit's own roll/pitch
-    # choice would dominate the tilt (hall fast-straight: 2.1 deg RMS vs 0.7 from the start)
-    try:
-        out["rotation_breakdown_origin"] = rotation_breakdown(T_est, T_ref, align="origin").to_dict()
-    except Exception as e:
-        out["rotation_breakdown_origin"] = {"error": str(e)}
+    # cgsim's worlds are z-up; a TUM world's up is unknown (reported anyway)
+    out.update(trajectory_diagnostics(T_est, T_ref))
     return out
 
 

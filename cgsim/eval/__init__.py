@@ -20,7 +20,7 @@ _EXPORTS = {
     "trajectory": (
         "ALIGN_MODES", "AssociationError", "AteBreakdown", "AteResult", "RpeResult", "align_trajectory",
         "alignment_transform", "apply_alignment", "associate", "ate", "ate_breakdown", "evaluate_ate", "rpe",
-        "rpe_pairs", "RotationBreakdown", "rotation_breakdown",
+        "rpe_pairs", "RotationBreakdown", "rotation_breakdown", "trajectory_diagnostics",
     ),
     "image": ("psnr", "ssim", "ssim_map", "gaussian_window_1d"),
     "depth": (

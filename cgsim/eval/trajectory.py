@@ -509,6 +509,14 @@ def rpe(
 # ------------------------------------------------------------------------------- error breakdown
 
 
+def _unit_up(up, who: str) -> np.ndarray:
+    """``up`` as a unit 3-vector; ValueError naming ``who`` for anything else."""
+    up = np.asarray(up, dtype=np.float64).reshape(-1)
+    if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
+        raise ValueError(f"{who}: up must be a finite non-zero 3-vector, got {up!r}")
+    return up / np.linalg.norm(up)
+
+
 @dataclass(frozen=True, slots=True)
 class AteBreakdown:
     """Where an aligned trajectory's position error lies. Metres (RMSE over the poses).
@@ -551,14 +559,11 @@ def ate_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = "sim3
     are taken as consecutive: with gaps (a ``valid`` mask) the tangent and the windows run
     across them. The three RMSEs add up in quadrature to ``ate(..., align).rmse``.
     """
-    up = np.asarray(up, dtype=np.float64).reshape(-1)
-    if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
-        raise ValueError(f"ate_breakdown: up must be a finite non-zero 3-vector, got {up!r}")
+    up = _unit_up(up, "ate_breakdown")
     if int(window) < 1:
         raise ValueError(f"ate_breakdown: window must be >= 1 step, got {window!r}")
     T_al, _, _ = align_trajectory(T_est, T_ref, align)
     T_ref = np.asarray(T_ref, dtype=np.float64)
-    up = up / np.linalg.norm(up)
     p_ref = T_ref[:, :3, 3]
     err = T_al[:, :3, 3] - p_ref
     n = len(p_ref)
@@ -616,10 +621,7 @@ def rotation_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = 
     in the reference world, is split swing-twist about ``up``: the twist angle is the heading
     error, and the swing angle (that of dR up against up) the tilt error.
     """
-    up = np.asarray(up, dtype=np.float64).reshape(-1)
-    if up.shape != (3,) or not np.all(np.isfinite(up)) or np.linalg.norm(up) < 1e-9:
-        raise ValueError(f"rotation_breakdown: up must be a finite non-zero 3-vector, got {up!r}")
-    up = up / np.linalg.norm(up)
+    up = _unit_up(up, "rotation_breakdown")
     T_al, _, _ = align_trajectory(T_est, T_ref, align)
     R_ref = np.asarray(T_ref, dtype=np.float64)[:, :3, :3]
     dR = T_al[:, :3, :3] @ np.transpose(R_ref, (0, 2, 1))
@@ -630,6 +632,22 @@ def rotation_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = 
     rms = (lambda x: float(np.sqrt(np.mean(x * x))))
     return RotationBreakdown(align=align, tilt_rmse=rms(tilt), tilt_max=float(tilt.max()),
                              heading_rmse=rms(heading), heading_max=float(heading.max()))
+
+
+def trajectory_diagnostics(T_est: np.ndarray, T_ref: np.ndarray, up=(0.0, 0.0, 1.0)) -> dict:
+    """The error breakdowns a run's metrics carry, as dicts: ``ate_breakdown_sim3`` (where the
+    Sim(3) residual lies, the scale per 10 poses) and ``rotation_breakdown_origin`` (tilt and
+    heading drift from the first pose: after an SE(3) fit, a straight walk's fitted roll/pitch
+    would dominate the tilt, 2.1 vs 0.7 deg RMS on hall fast-straight). Diagnostics must not
+    cost a run its other numbers: a failing one gives ``{"error": message}``."""
+    out = {}
+    for key, fn in (("ate_breakdown_sim3", lambda: ate_breakdown(T_est, T_ref, align="sim3", up=up)),
+                    ("rotation_breakdown_origin", lambda: rotation_breakdown(T_est, T_ref, align="origin", up=up))):
+        try:
+            out[key] = fn().to_dict()
+        except Exception as e:
+            out[key] = {"error": str(e)}
+    return out
 
 
 __all__ = [
@@ -648,5 +666,6 @@ __all__ = [
     "evaluate_ate",
     "rotation_breakdown",
     "rpe",
+    "trajectory_diagnostics",
     "rpe_pairs",
 ]

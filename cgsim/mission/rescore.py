@@ -91,7 +91,7 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     """Single-agent metrics of agents/<name> against gt/<name>: ATE (SE(3), Sim(3), origin),
     RPE (1 frame), PSNR / SSIM / depth L1 of the final map rendered at the keyframes."""
     from cgsim.datasets import read_tum_trajectory
-    from cgsim.eval import ate, ate_breakdown, rotation_breakdown, rpe
+    from cgsim.eval import ate, rpe, trajectory_diagnostics
 
     run_dir = Path(run_dir)
     d = run_dir / "agents" / name
@@ -115,13 +115,7 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
             rp = rpe(Te, Tr, delta=1)
             out["rpe"] = {"trans_rmse_m": float(rp.trans_rmse), "rot_rmse_deg": float(rp.rot_rmse_deg),
                           "delta_frames": 1}
-            # the same diagnostics as a single-agent run's metrics.json (the scenes are z-up);
-            # they must not cost the agent its ATE numbers
-            try:
-                out["ate_breakdown_sim3"] = ate_breakdown(Te, Tr, align="sim3").to_dict()
-                out["rotation_breakdown_origin"] = rotation_breakdown(Te, Tr, align="origin").to_dict()
-            except Exception as e:
-                out["breakdown_error"] = str(e)
+            out.update(trajectory_diagnostics(Te, Tr))  # as a single-agent run's (z-up scenes)
     for k in ("ate_rmse_m", "ate_rmse_sim3_m", "ate_rmse_origin_m"):
         out.setdefault(k, _nan())
     out.setdefault("rpe", {"trans_rmse_m": _nan(), "rot_rmse_deg": _nan(), "delta_frames": 1})
