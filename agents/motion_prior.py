@@ -214,8 +214,7 @@ class ImuPrior:
     # ------------------------------------------------------------ gravity
 
     def _accumulate_gravity(self, knots, Rs: list[np.ndarray]) -> None:
-        if self._grav_done or self.cfg.gravity_init != "accel_mean" or (
-                self.gravity_window_estimate is not None and self.gravity_window_estimate.get("applied")):
+        if self._grav_done or self.cfg.gravity_init != "accel_mean" or self._window_gravity_applied:
             return
         T, A, _, _ = knots
         if self._grav_t0 is None:
@@ -267,7 +266,7 @@ class ImuPrior:
             return
         x, *_ = np.linalg.lstsq(*self._vi_system(self._align, with_scale=False), rcond=None)
         g = x[-3:]
-        if self.gravity_window_estimate is not None and self.gravity_window_estimate.get("applied"):
+        if self._window_gravity_applied:
             g = self.gravity_w  # ``gravity_from_window`` measured it already (and better)
         if np.linalg.norm(g) > 1e-3:
             self.gravity_w = g / np.linalg.norm(g) * self.cfg.gravity_magnitude
@@ -314,6 +313,16 @@ class ImuPrior:
             self._scale_pending = s_hat
             self.v_world = x[3 * m:3 * m + 3].copy()  # metric already
 
+    @property
+    def _window_gravity_applied(self) -> bool:
+        """``gravity_from_window`` has replaced the map's gravity."""
+        return bool(self.gravity_window_estimate and self.gravity_window_estimate.get("applied"))
+
+    def _plausible_gravity(self, n: float) -> bool:
+        """A measured |g| within 10 % of ``gravity_magnitude`` (else a velocity jump or a
+        tracking failure spoilt the window)."""
+        return bool(np.isfinite(n)) and abs(n - self.cfg.gravity_magnitude) <= 0.1 * self.cfg.gravity_magnitude
+
     def _measure_gravity(self) -> np.ndarray | None:
         """Unit gravity in the IMU frame at the last tracked frame from the window's intervals.
 
@@ -334,9 +343,7 @@ class ImuPrior:
         dv_w = self.v_world - win[0][3]
         g_i = (self.T_world_imu[:3, :3].T @ dv_w - S) / T_win
         n = float(np.linalg.norm(g_i))
-        if not np.isfinite(n) or abs(n - self.cfg.gravity_magnitude) > 0.1 * self.cfg.gravity_magnitude:
-            return None
-        return g_i / n
+        return g_i / n if self._plausible_gravity(n) else None
 
     def _measure_map_gravity(self, pend: dict, dt: float, v_start: np.ndarray | None) -> None:
         """``gravity_from_window``: collect intervals from the first frame; once they span
@@ -361,7 +368,7 @@ class ImuPrior:
         R_w_i0 = win[0][4]
         g_i0 = (R_w_i0.T @ (self.v_world - win[0][3]) - S) / T_win
         n = float(np.linalg.norm(g_i0))
-        if not np.isfinite(n) or abs(n - self.cfg.gravity_magnitude) > 0.1 * self.cfg.gravity_magnitude:
+        if not self._plausible_gravity(n):
             self.gravity_window_estimate = {"applied": False, "magnitude": n, "window_s": T_win}
             return
         g_new = R_w_i0 @ g_i0 / n * self.cfg.gravity_magnitude
