@@ -69,6 +69,18 @@ def build_dataset(name: str, cache: Path) -> Path:
     return agent
 
 
+def load_overrides(config: str | None, depth_seed: int | None) -> dict:
+    """SlamConfig overrides from a YAML file (or none), with ``depth.seed`` set when given."""
+    cfg: dict = {}
+    if config:
+        import yaml
+
+        cfg = yaml.safe_load(Path(config).read_text()) or {}
+    if depth_seed is not None:
+        cfg = {**cfg, "depth": {**(cfg.get("depth") or {}), "seed": depth_seed}}
+    return cfg
+
+
 def run_case(ds: Path, out: Path, prior: str, depth: str, cfg: dict, record: bool,
              max_frames: int | None) -> dict:
     code = _RUN.format(root=str(ROOT), cfg=json.dumps(cfg), ds=str(ds), out=str(out), depth=depth,
@@ -128,13 +140,7 @@ def main(argv=None) -> int:
     cache = Path(args.cache)
     cache.mkdir(parents=True, exist_ok=True)
     out_root = Path(args.out) if args.out else cache / "runs"
-    cfg = {}
-    if args.config:
-        import yaml
-
-        cfg = yaml.safe_load(Path(args.config).read_text()) or {}
-    if args.depth_seed is not None:
-        cfg = {**cfg, "depth": {**(cfg.get("depth") or {}), "seed": args.depth_seed}}
+    cfg = load_overrides(args.config, args.depth_seed)
     rows = []
     for case in args.cases.split(","):
         ds = build_dataset(case, cache)

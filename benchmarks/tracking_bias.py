@@ -113,7 +113,7 @@ def run_case(ds: Path, mode: str, cfg_dict: dict, depth: str, min_step: float) -
 
 
 def main(argv=None) -> int:
-    from slam import build_dataset
+    from slam import build_dataset, load_overrides
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--cache", default="/tmp/cgsim_slam_bench", help="dataset cache folder (benchmarks/slam.py's)")
@@ -125,13 +125,7 @@ def main(argv=None) -> int:
     ap.add_argument("--min-step", type=float, default=0.02, help="true steps shorter than this [m] are left out")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    cfg: dict = {}
-    if args.config:
-        import yaml
-
-        cfg = yaml.safe_load(Path(args.config).read_text()) or {}
-    if args.depth_seed is not None:
-        cfg = {**cfg, "depth": {**(cfg.get("depth") or {}), "seed": args.depth_seed}}
+    cfg = load_overrides(args.config, args.depth_seed)
     out = []
     for case in args.cases.split(","):
         r = run_case(build_dataset(case, Path(args.cache)), args.mode, cfg, args.depth, args.min_step)
