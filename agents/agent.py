@@ -99,6 +99,7 @@ class SlamAgent:
         self._queue: list[Keyframe] = []
         self._stop = False
         self._snapshot = None  # threaded mapping: the map tracking renders (published per step)
+        self._kf_template = None  # tracking.gn_template="keyframe": the last keyframe as template
         self.scale_corrections: list[dict] = []  # motion_prior.scale_init: {frame, scale} applied
         # tracking.vignetting_compensation: keyframe index -> (raw rgb, exposure gain, vignette
         # params it was corrected with), so early keyframes can be re-corrected
@@ -174,6 +175,21 @@ class SlamAgent:
             dr, op = out.depth.cpu().numpy(), out.opacity.cpu().numpy()
             self.mapper.note_render(kf, dr, op)
             self.keyframer.set_last_keyframe(kf.index, kf.T_world_cam, dr, op)
+            if self.cfg.tracking.gn_template == "keyframe":
+                self._kf_template = self._keyframe_template(kf, dr, op)
+
+    def _keyframe_template(self, kf: Keyframe, dr: np.ndarray, op: np.ndarray):
+        """The tracker's keyframe template with the depth ``tracking.gn_keyframe_depth`` names."""
+        from cgsim.splat.rasterize import planar_depth_available
+
+        src = self.cfg.tracking.gn_keyframe_depth
+        if src == "estimate":
+            dr = np.asarray(kf.depth, dtype=np.float32)
+        elif src == "planar" and not self.cfg.mapping.planar_depth \
+                and planar_depth_available(self.mapper.backend, self.mapper.gmap.means.device):
+            with self._lock, torch.no_grad():
+                dr = self.mapper._render(kf.T_world_cam, depth_mode="planar").depth.cpu().numpy()
+        return self.tracker.keyframe_template(kf.T_world_cam, kf.rgb, dr, op)
 
     def _start_worker(self) -> None:
         if self._worker is not None and self._worker.is_alive():
@@ -241,13 +257,15 @@ class SlamAgent:
                     res = self.tracker.track(self._snapshot, frame.rgb, T_prior,
                                              None if depth_est is None else depth_est.depth,
                                              use_prior=self._inertial_prior(frame),
-                                             depth_bias=self.mapper.render_depth_bias)
+                                             depth_bias=self.mapper.render_depth_bias,
+                                             keyframe=self._kf_template)
             else:
                 with self.timer("tracking"), self._lock:
                     res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
                                              None if depth_est is None else depth_est.depth,
                                              use_prior=self._inertial_prior(frame),
-                                             depth_bias=self.mapper.render_depth_bias)
+                                             depth_bias=self.mapper.render_depth_bias,
+                                             keyframe=self._kf_template)
             T = res.T_world_cam
             self.last_track = res
         with self.timer("keyframe_decision"):
@@ -301,6 +319,11 @@ class SlamAgent:
         s = take() if take is not None else None
         if s is not None:
             T = self._apply_scale_correction(float(s), T)
+        if decision.is_keyframe:
+            with self._lock:
+                s = self.mapper.take_scale_anchor()
+            if s is not None:
+                T = self._apply_scale_correction(s, T)
         return T
 
     def _apply_scale_correction(self, s: float, T_last: np.ndarray) -> np.ndarray:
@@ -331,6 +354,11 @@ class SlamAgent:
                 self.tracker.vignette._hist.clear()  # its frame pairs hold poses and depths in the old scale
             if self._snapshot is not None:
                 self._snapshot = self.mapper.gmap.detach().clone()
+            kt = self._kf_template
+            if kt is not None:
+                T_kf = kt.T_world_kf.copy()
+                T_kf[:3, 3] *= s
+                self._kf_template = type(kt)(T_kf, kt.gray, (kt.depth * np.float32(s)).astype(np.float32), kt.mask)
         T = np.asarray(T_last, dtype=np.float64).copy()
         T[:3, 3] *= s
         self.prior.rescale(s, T)

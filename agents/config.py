@@ -82,6 +82,22 @@ class TrackingConfig:
     template of every pyramid level (render-once direct alignment: the rendered pixels are
     warped analytically with their rendered depth, no re-render per iteration); each further
     render re-linearises at the current estimate and refines on the finest level only."""
+    gn_template: str = "render"
+    """Gauss-Newton: what the frame is aligned to (ours). ``"render"``: the map rendered at the
+    motion prior (frame-to-model, the paper's tracking against the map). ``"keyframe"``: the last
+    keyframe's own image with the map's depth rendered at the keyframe's pose (frame-to-keyframe
+    direct alignment, as in LSD-SLAM / DSO): the photometric template is an observed image, so
+    how far the map's colours have converged cannot pull the pose, and no render per frame is
+    needed (docs/slam.md "Session 8")."""
+    gn_keyframe_depth: str = "planar"
+    """``gn_template="keyframe"``: the template's depth (ours). ``"planar"``: the map's planar
+    rendered depth at the keyframe (unbiased on slanted surfaces; numba backend, else the
+    expected depth); ``"expected"``: the map's expected depth, biased short on slanted surfaces,
+    which with a keyframe template shortens every tracked step by the same fraction;
+    ``"estimate"``: the keyframe's own (scale-aligned) depth-model estimate."""
+    min_keyframe_template_fraction: float = 0.2
+    """``gn_template="keyframe"``: below this fraction of valid keyframe pixels the frame is
+    tracked against the rendered map instead (ours)."""
     gn_min_width: int = 32
     """Gauss-Newton: pyramid levels narrower than this [px] are skipped (ours; at 64x48 a 16 px
     level aligns to the wrong basin)."""
@@ -372,6 +388,19 @@ class MappingConfig:
     0.5: fast 38.5 / 28.8 vs 21.7 / 10.2 cm (two depth seeds), square 34.6 / 29.2 vs 26.7 / 11.5,
     slow 5.4 / 6.7 vs 5.9 / 3.7, office 1.4 / 1.5 vs 1.7 / 1.1, apartment tour 29.1 vs 16.7 (seed 1).
     Before the far walls were stored, 0.7 had measured worse (hall fast 143 vs 84 cm)."""
+    scale_anchor: bool = False
+    """Depth-model scale anchor (ours, beyond the paper): every keyframe's alignment measures the
+    map's scale against the depth model's, log(median(D_render / D_estimate)); their running mean
+    over *all* keyframes so far is the map's scale error against the model's metric average, and
+    after each keyframe the agent rescales map, keyframes and trajectory about the origin by
+    exp(-``scale_anchor_gain`` x that mean) (``SlamAgent._apply_scale_correction``). Without it
+    the map keeps its first keyframes' scale error (chained by ``align_gain``). Needs a tracker
+    that does not itself shorten or stretch the steps (``tracking.gn_template="keyframe"``;
+    docs/slam.md "Session 8")."""
+    scale_anchor_min_keyframes: int = 5
+    """Scale anchor: keyframe alignments needed before the first correction (ours)."""
+    scale_anchor_gain: float = 1.0
+    """Scale anchor: fraction of the measured mean log-scale error removed at each keyframe (ours)."""
     depth_min_m: float = 0.05
     """Depth estimates below this are treated as invalid when seeding (ours)."""
 
@@ -656,6 +685,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
 _CHOICES = {
     ("TrackingConfig", "method"): ("gauss_newton", "adam"),
     ("TrackingConfig", "gn_edge_test"): ("spread", "planar"),
+    ("TrackingConfig", "gn_template"): ("render", "keyframe"),
+    ("TrackingConfig", "gn_keyframe_depth"): ("planar", "expected", "estimate"),
     ("MotionPriorConfig", "kind"): ("imu", "constant_velocity", "constant-velocity"),
     ("MotionPriorConfig", "gravity_init"): ("accel_mean", "tracked", "known"),
 }
@@ -702,6 +733,10 @@ def _validate(obj: Any, prefix: str) -> None:
             v = getattr(obj, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(f"{prefix}{name}: must be a finite number >= 0, got {v!r}")
+        if obj.scale_anchor_min_keyframes < 1:
+            raise ConfigError(f"{prefix}scale_anchor_min_keyframes: must be >= 1, got {obj.scale_anchor_min_keyframes}")
+        if not (math.isfinite(obj.scale_anchor_gain) and 0.0 < obj.scale_anchor_gain <= 1.0):
+            raise ConfigError(f"{prefix}scale_anchor_gain: must be in (0, 1], got {obj.scale_anchor_gain!r}")
     if isinstance(obj, MotionPriorConfig):
         if not (math.isfinite(obj.gravity_window_s) and obj.gravity_window_s >= 0.5):
             raise ConfigError(f"{prefix}gravity_window_s: must be a finite number >= 0.5 (seconds), "
@@ -711,6 +746,9 @@ def _validate(obj: Any, prefix: str) -> None:
     if isinstance(obj, TrackingConfig):
         if obj.downscale < 1:
             raise ConfigError(f"{prefix}downscale: must be >= 1, got {obj.downscale}")
+        f = obj.min_keyframe_template_fraction
+        if not (math.isfinite(f) and 0.0 <= f <= 1.0):
+            raise ConfigError(f"{prefix}min_keyframe_template_fraction: must be in [0, 1], got {f!r}")
 
 
 def load_config(path: str | Path) -> SlamConfig:

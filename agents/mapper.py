@@ -199,6 +199,8 @@ class Mapper:
         self.gravity_world: np.ndarray | None = None
         """Unit gravity direction [3] in the map frame (the agent sets it from its IMU prior)."""
         self._render_bias: list[float] = []
+        self._scale_log: list[float] = []
+        """log(map depth / depth-model depth) of every aligned keyframe (``mapping.scale_anchor``)."""
 
     # ---------------------------------------------------------------- helpers
 
@@ -293,8 +295,10 @@ class Mapper:
         # the last keyframes at their own poses (note_render).
         bias = float(np.median(self._render_bias[-5:])) if self._render_bias else 1.0
         s = float(np.median(ratio)) / bias
-        if not np.isfinite(s):
+        if not np.isfinite(s) or s <= 0:
             return
+        if abs(np.log(s)) <= np.log1p(c.align_max_correction):
+            self._scale_log.append(float(np.log(s)))
         if c.align_reject and abs(np.log(s)) > np.log1p(c.align_max_correction):
             # far beyond the depth model's scale error: the map or the pose is wrong here, not
             # the estimate; trust the metric estimate as is (ours)
@@ -305,6 +309,18 @@ class Mapper:
         kf.depth = (kf.depth * s).astype(np.float32)
         kf.depth_scale = s
         kf._cache.clear()
+
+    def take_scale_anchor(self) -> float | None:
+        """The world rescale factor the scale anchor asks for now (``mapping.scale_anchor``), or
+        None. The stored log-ratios are shifted as if it were applied: the caller must apply it."""
+        c = self.cfg
+        if not c.scale_anchor or len(self._scale_log) < max(c.scale_anchor_min_keyframes, 1):
+            return None
+        corr = -float(c.scale_anchor_gain) * float(np.mean(self._scale_log))
+        if not np.isfinite(corr) or abs(corr) < 1e-4:
+            return None
+        self._scale_log = [x + corr for x in self._scale_log]
+        return float(np.exp(corr))
 
     @property
     def render_depth_bias(self) -> float:

@@ -45,8 +45,20 @@ from cgsim.types import CameraIntrinsics
 
 from .config import TrackingConfig
 
-__all__ = ["Tracker", "TrackResult", "VignetteEstimator", "opacity_mask", "to_gray", "resize_image",
+__all__ = ["Tracker", "TrackResult", "KeyframeTemplate", "VignetteEstimator", "opacity_mask", "to_gray", "resize_image",
            "radius2_map"]
+
+
+@dataclass(frozen=True, slots=True)
+class KeyframeTemplate:
+    """The last keyframe as a Gauss-Newton template (``tracking.gn_template="keyframe"``):
+    T_world_kf [4, 4], gray [H, W] float32 (the keyframe image as the map holds it), depth [H, W]
+    (the map rendered at the keyframe), mask [H, W] bool (pixels to warp)."""
+
+    T_world_kf: np.ndarray
+    gray: np.ndarray
+    depth: np.ndarray
+    mask: np.ndarray
 
 
 @dataclass(frozen=True, slots=True)
@@ -316,7 +328,8 @@ class Tracker:
     # ------------------------------------------------------------------ public
 
     def track(self, gmap, rgb: np.ndarray, T_init: np.ndarray, depth_est: np.ndarray | None = None,
-              method: str | None = None, use_prior: bool = False, depth_bias: float = 1.0) -> TrackResult:
+              method: str | None = None, use_prior: bool = False, depth_bias: float = 1.0,
+              keyframe: KeyframeTemplate | None = None) -> TrackResult:
         """Optimise T_world_cam of image ``rgb`` [H, W, 3] from ``T_init`` against the fixed map.
 
         depth_est [H, W] metres (0 = unknown) enables the Pearson term (adam only).
@@ -324,6 +337,8 @@ class Tracker:
         (``gn_prior_sigma_*``) to its normal equations.
         depth_bias: the rendered expected depth's bias median(D_render / D_true) measured by the
         mapper; GN divides the template depth by it (``gn_correct_depth_bias``).
+        keyframe: the last keyframe's template; GN aligns the frame to it instead of to the map
+        rendered at ``T_init`` when ``gn_template="keyframe"``.
         """
         method = method or self.cfg.method
         if len(gmap) == 0:
@@ -332,8 +347,9 @@ class Tracker:
             res = self._track_adam(gmap, rgb, T_init, depth_est)
         elif method == "gauss_newton":
             b = float(depth_bias) if self.cfg.gn_correct_depth_bias and np.isfinite(depth_bias) else 1.0
+            kt = keyframe if self.cfg.gn_template == "keyframe" else None
             res = self._track_gn(gmap, rgb, T_init, self._prior_weights() if use_prior else None,
-                                 depth_scale=1.0 / float(np.clip(b, 0.8, 1.2)))
+                                 depth_scale=1.0 / float(np.clip(b, 0.8, 1.2)), keyframe=kt)
         else:
             raise ValueError(f"tracking.method: unknown {method!r} (expected 'gauss_newton' or 'adam')")
         dev = np.linalg.norm(res.T_world_cam[:3, 3] - np.asarray(T_init)[:3, 3])
@@ -420,7 +436,21 @@ class Tracker:
             from .mapper import low_alpha_depth
 
             dep = low_alpha_depth(gmap, se3_inverse(T_cw), intr, self.backend, dep)
-        gray = to_gray(out.color.numpy())
+        return to_gray(out.color.numpy()), dep, self._template_mask(dep, op)
+
+    def keyframe_template(self, T_world_kf: np.ndarray, rgb: np.ndarray, depth: np.ndarray,
+                          opacity: np.ndarray) -> "KeyframeTemplate":
+        """A keyframe's own image as the Gauss-Newton template (``gn_template="keyframe"``):
+        ``rgb`` as inserted into the map (photometrically corrected), ``depth``/``opacity`` the map
+        rendered at the keyframe's pose ``T_world_kf``; pixels the map does not cover opaquely
+        and occlusion edges are dropped as in the rendered template."""
+        dep = np.asarray(depth, dtype=np.float32)
+        return KeyframeTemplate(np.asarray(T_world_kf, dtype=np.float64).copy(), to_gray(rgb), dep,
+                                self._template_mask(dep, np.asarray(opacity)))
+
+    def _template_mask(self, dep: np.ndarray, op: np.ndarray) -> np.ndarray:
+        """Template pixels to warp: opaque in the map, a valid depth, not on an occlusion edge."""
+        cfg = self.cfg
         m = opacity_mask(op, cfg.opacity_threshold, cfg.min_mask_fraction) & (dep > 1e-3) & np.isfinite(dep)
         if cfg.gn_depth_edge > 0:
             # expected depth mixes surfaces at occlusion boundaries: such a pixel back-projects to
@@ -438,7 +468,7 @@ class Tracker:
                 dmin = cv2.erode(np.where(m, dep, np.inf).astype(np.float32), k)
                 with np.errstate(over="ignore", invalid="ignore"):
                     m &= dmax <= (1.0 + cfg.gn_depth_edge) * dmin
-        return gray, dep, m
+        return m
 
     @staticmethod
     def _pool_template(gray, dep, m, coplanar: float = 0.0):
@@ -476,10 +506,12 @@ class Tracker:
         return np.array([1 / st ** 2] * 3 + [1 / sr ** 2] * 3, dtype=np.float64)
 
     def _track_gn(self, gmap, rgb, T_init, prior_w: np.ndarray | None = None,
-                  depth_scale: float = 1.0) -> TrackResult:
+                  depth_scale: float = 1.0, keyframe: KeyframeTemplate | None = None) -> TrackResult:
         """Render-once direct alignment (module docstring): one render at the prior per pass.
 
         prior_w [6]: diag of the prior pose term's information (``_prior_weights``), or None.
+        keyframe: align to this keyframe template (one pass, no render) instead; the map is
+        rendered at the prior only when the keyframe covers too little of it.
         """
         import cv2
 
@@ -497,7 +529,7 @@ class Tracker:
                 gray_full = (gray_full * self.vignette.correction()).astype(np.float32)
         T_cw = se3_inverse(np.asarray(T_init, dtype=np.float64))
         T_wc_prior = np.asarray(T_init, dtype=np.float64)  # inverse of the prior T_cw
-        gmap = gmap.detach()
+        gmap = gmap.detach() if gmap is not None else None
         renders = 0
         iters = 0
         loss = float("nan")
@@ -506,21 +538,29 @@ class Tracker:
         intr0 = self._level_intrinsics(cfg.downscale)
         obs_pyr = {}
         gain = 1.0
-        for pass_ in range(max(cfg.gn_renders, 1)):
-            tmpl = self._template(gmap, T_cw, intr0)
+        if keyframe is not None and (keyframe.gray.shape != (intr0.height, intr0.width)
+                                     or keyframe.mask.mean() < cfg.min_keyframe_template_fraction):
+            keyframe = None
+        n_ok_fine = None
+        for pass_ in range(1 if keyframe is not None else max(cfg.gn_renders, 1)):
+            if keyframe is not None:
+                tmpl = (keyframe.gray, keyframe.depth, keyframe.mask)
+                T_cw_t = se3_inverse(keyframe.T_world_kf)
+            else:
+                tmpl = self._template(gmap, T_cw, intr0)
+                T_cw_t = T_cw.copy()
+                renders += 1
             if depth_scale != 1.0:
                 tmpl = (tmpl[0], tmpl[1] * np.float32(depth_scale), tmpl[2])
-            renders += 1
             if pass_ == 0:
                 coverage = float(np.mean(tmpl[2]))
                 if self.vignette is not None:
-                    self._vig_obs = (gray_raw, self._world_points(tmpl, T_cw, intr0),
-                                     tmpl[1] if tmpl[1].shape == gray_raw.shape else None, T_cw.copy())
+                    self._vig_obs = (gray_raw, self._world_points(tmpl, T_cw_t, intr0),
+                                     tmpl[1] if tmpl[1].shape == gray_raw.shape else None, T_cw_t.copy())
             if pass_ == 0 and cfg.exposure_compensation:
                 gain = self._exposure_gain(gray_full, tmpl[0], tmpl[2])
                 if gain != 1.0:
                     gray_full = (gray_full * np.float32(gain)).astype(np.float32)
-            T_cw_t = T_cw.copy()
             pyr = [tmpl]
             for _ in range(1, n_levels):
                 pyr.append(self._pool_template(*pyr[-1], coplanar=self._coplanar_tol()))
@@ -559,6 +599,8 @@ class Tracker:
                         if prev is not None:
                             T_cw = prev[1]
                         break
+                    if level == 0:
+                        n_ok_fine = n_ok
                     ok = np.isfinite(hub_all)
                     hd = cfg.gn_huber_delta
                     if prior_w is not None and Wp is None:
@@ -618,6 +660,9 @@ class Tracker:
                     if np.linalg.norm(xi) < cfg.gn_min_update:
                         converged = True
                         break
+        if keyframe is not None and n_ok_fine is not None:
+            # the view's map coverage (keyframe decision): keyframe pixels that land in this image
+            coverage = min(float(n_ok_fine) / gray_full.size, coverage)
         return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged, gain, coverage, vig)
 
     def _world_points(self, tmpl, T_cw, intr: CameraIntrinsics):

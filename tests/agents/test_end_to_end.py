@@ -115,3 +115,31 @@ def test_fresh_compile_and_cached_kernels_give_the_same_run(tmp_path):
     assert m0 > 0 and h0 == 0      # the serial kernels (1 thread) were compiled in the first child
     assert h1 > 0 and m1 == 0      # ... and loaded from the cache in the second
     assert d0 == d1
+
+
+def test_keyframe_template_tracking_and_scale_anchor_run_end_to_end(dataset, tmp_path):
+    """tracking.gn_template="keyframe" with mapping.scale_anchor: the run tracks as well as the
+    default on the synthetic path, and a world rescale carries the keyframe template with it."""
+    from agents.agent import SlamAgent
+    from cgsim.datasets import load_sequence
+    from cgsim.models.depth import depth_model_from_config
+
+    cfg = SlamConfig().replace(tracking={"gn_template": "keyframe"},
+                               mapping={"iterations_per_keyframe": 8, "scale_anchor": True,
+                                        "scale_anchor_min_keyframes": 2})
+    m = run_slam(dataset, tmp_path / "run", cfg, depth_model="oracle", motion_prior="imu", progress=False,
+                 record=False)
+    assert m["ate_rmse_m"] < 0.03, m["ate_rmse_m"]   # measured 2.1 cm (default 2.6, oracle depth)
+    seq = load_sequence(dataset)
+    cfg = cfg.replace(depth={"model": "oracle"})
+    agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, depth_model_from_config(cfg.depth), motion_prior="imu")
+    T = None
+    for i in range(3):
+        T = agent.process(seq.frame(i), seq.ground_truth(i))
+    kt = agent._kf_template
+    assert kt is not None and kt.mask.any()
+    T2 = agent._apply_scale_correction(1.1, T)
+    np.testing.assert_allclose(T2[:3, 3], 1.1 * T[:3, 3])
+    np.testing.assert_allclose(agent._kf_template.T_world_kf[:3, 3], 1.1 * kt.T_world_kf[:3, 3])
+    np.testing.assert_allclose(agent._kf_template.depth, 1.1 * kt.depth, rtol=1e-6)
+    np.testing.assert_array_equal(agent._kf_template.mask, kt.mask)

@@ -168,3 +168,38 @@ def test_local_ba_with_the_gravity_term_turns_a_keyframe_to_its_measured_gravity
     free, held = tilt_after(0.0), tilt_after(1e4)
     assert free > 0.8, free
     assert held < 0.5 * free, (free, held)
+
+
+def test_scale_anchor_measures_the_maps_scale_against_the_depth_model_and_asks_to_undo_it():
+    """mapping.scale_anchor: each aligned keyframe records log(map depth / estimate); the anchor
+    asks for the world rescale that brings their mean to 0 (times its gain) and shifts the record
+    as if applied."""
+    torch.set_flush_denormal(True)
+    g = textured_room()
+    kfs = _views(g, [np.eye(4), se3_exp(np.array([0.03, 0, 0.02, 0, -0.03, 0])),
+                     se3_exp(np.array([0.05, 0, 0.03, 0, -0.05, 0]))])
+    cfg = MappingConfig(iterations_per_keyframe=0, scale_anchor=True, scale_anchor_min_keyframes=2)
+    control = Mapper(cfg, INTR, seed=0)
+    control.add_keyframe(_views(g, [np.eye(4)])[0])
+    control.add_keyframe(_views(g, [kfs[1].T_world_cam])[0])   # exact depth: the map's own render bias
+    m = Mapper(cfg, INTR, seed=0)
+    m.add_keyframe(kfs[0])
+    assert m.take_scale_anchor() is None                     # nothing measured yet
+    kfs[1].depth = kfs[1].depth / np.float32(1.08)           # the depth model reads 8 % short
+    m.add_keyframe(kfs[1])
+    assert abs(control._scale_log[0]) < 0.05
+    assert m._scale_log[0] - control._scale_log[0] == pytest.approx(np.log(1.08), abs=1e-5)
+    assert m.take_scale_anchor() is None                     # below scale_anchor_min_keyframes
+    kfs[2].depth = kfs[2].depth / np.float32(1.02)
+    m.add_keyframe(kfs[2])
+    logs = list(m._scale_log)
+    s = m.take_scale_anchor()
+    assert s == pytest.approx(np.exp(-np.mean(logs)), rel=1e-9)
+    assert 1 / 1.08 < s < 1.0
+    assert np.mean(m._scale_log) == pytest.approx(0.0, abs=1e-12)
+    assert m.take_scale_anchor() is None                     # nothing left to correct
+    half = Mapper(MappingConfig(iterations_per_keyframe=0, scale_anchor=True, scale_anchor_min_keyframes=1,
+                                scale_anchor_gain=0.5), INTR, seed=0)
+    half._scale_log = [np.log(1.1)]
+    assert half.take_scale_anchor() == pytest.approx(1.1 ** -0.5, rel=1e-9)
+    assert Mapper(MappingConfig(), INTR, seed=0).take_scale_anchor() is None   # off by default

@@ -250,3 +250,84 @@ def test_coplanar_pyramid_pooling_averages_inverse_depth():
     sel = ok & (exact > 0)
     assert sel.sum() > ok_old.sum()
     np.testing.assert_allclose(d2[sel], exact[sel], rtol=1e-4)
+
+
+# ---------------------------------------------------------------- keyframe template (session 8)
+
+# the keyframe: 1.7 cm behind the frame, 0.3 deg off (from 9 cm, this small room's disocclusions
+# leave ~1 cm whatever the template: the render-once tracker with that prior errs the same)
+T_KF = T_A @ se3_exp(np.array([0.005, 0.005, -0.015, 0.003, 0.005, 0.0]))
+
+
+def _keyframe_template(trk, g, T_kf=T_KF):
+    with torch.no_grad():
+        out = render(g, T_kf, INTR.K, INTR.width, INTR.height)
+    rgb = (out.color.numpy().clip(0, 1) * 255).round().astype(np.uint8)
+    return trk.keyframe_template(T_kf, rgb, out.depth.numpy(), out.opacity.numpy())
+
+
+def test_keyframe_template_recovers_the_pose_without_a_render(scene):
+    """gn_template="keyframe": the frame is aligned to the last keyframe's image warped with the
+    map's depth at the keyframe; nothing is rendered per frame."""
+    g, rgb = scene
+    T0 = T_A @ se3_exp(np.array([0.02, -0.015, 0.01, 0.01, -0.008, 0.012]))  # 2.7 cm, 0.9 deg
+    trk = Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="keyframe"), INTR)
+    kt = _keyframe_template(trk, g)
+    res = trk.track(g, rgb, T0, keyframe=kt)
+    et, er = _errors(res.T_world_cam, T_A)
+    assert res.renders == 0
+    assert et < 6e-3 and er < 0.15, (et, er)
+    # the default ("render") ignores a keyframe template and renders the map at the prior
+    ref = Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR).track(g, rgb, T0, keyframe=kt)
+    assert ref.renders == 1
+    # the view's coverage (keyframe decision) is the keyframe pixels that land in the frame: close
+    # to the rendered map's opaque fraction there, lower when the view moved forward (the
+    # keyframe's pixels spread over more of the frame; here 0.48 vs 0.57)
+    assert 0.75 * ref.coverage < res.coverage <= ref.coverage, (res.coverage, ref.coverage)
+
+
+def test_keyframe_template_is_not_pulled_by_unconverged_map_colours(scene):
+    """The map's geometry is right but its colours have not converged (flat grey): against the
+    rendered map the frame cannot be aligned and stays at the prior; against the keyframe's
+    observed image it is recovered."""
+    g, rgb = scene
+    grey = GaussianMap(g.means, g.quats, g.log_scales, g.opacity_logits, torch.full_like(g.colors, 0.5))
+    T0 = T_A @ se3_exp(np.array([0.015, -0.01, 0.01, 0.004, -0.004, 0.006]))  # 2 cm, 0.5 deg
+    with torch.no_grad():
+        out = render(g, T_KF, INTR.K, INTR.width, INTR.height)   # the keyframe as the camera saw it
+    kf_rgb = (out.color.numpy().clip(0, 1) * 255).round().astype(np.uint8)
+    with torch.no_grad():
+        geo = render(grey, T_KF, INTR.K, INTR.width, INTR.height)  # depth/opacity from the grey map
+    trk = Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="keyframe"), INTR)
+    kt = trk.keyframe_template(T_KF, kf_rgb, geo.depth.numpy(), geo.opacity.numpy())
+    et, er = _errors(trk.track(grey, rgb, T0, keyframe=kt).T_world_cam, T_A)
+    assert et < 6e-3 and er < 0.15, (et, er)
+    e0, _ = _errors(T0, T_A)
+    et_r, _ = _errors(Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR)
+                      .track(grey, rgb, T0).T_world_cam, T_A)
+    assert et_r > 0.5 * e0, (et_r, e0)
+
+
+def test_keyframe_template_falls_back_to_the_render_when_it_covers_too_little(scene):
+    g, rgb = scene
+    trk = Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="keyframe"), INTR)
+    kt = _keyframe_template(trk, g)
+    empty = type(kt)(kt.T_world_kf, kt.gray, kt.depth, np.zeros_like(kt.mask))
+    res = trk.track(g, rgb, T_A, keyframe=empty)
+    assert res.renders == 1
+    assert _errors(res.T_world_cam, T_A)[0] < 3e-3
+
+
+def test_gn_template_choices_are_validated():
+    from agents.config import ConfigError, SlamConfig
+
+    with pytest.raises(ConfigError, match="tracking.gn_template"):
+        SlamConfig.from_dict({"tracking": {"gn_template": "model"}})
+    with pytest.raises(ConfigError, match="tracking.gn_keyframe_depth"):
+        SlamConfig.from_dict({"tracking": {"gn_keyframe_depth": "median"}})
+    with pytest.raises(ConfigError, match="tracking.min_keyframe_template_fraction"):
+        SlamConfig.from_dict({"tracking": {"min_keyframe_template_fraction": 1.5}})
+    with pytest.raises(ConfigError, match="mapping.scale_anchor_gain"):
+        SlamConfig.from_dict({"mapping": {"scale_anchor_gain": 0.0}})
+    with pytest.raises(ConfigError, match="mapping.scale_anchor_min_keyframes"):
+        SlamConfig.from_dict({"mapping": {"scale_anchor_min_keyframes": 0}})
