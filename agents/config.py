@@ -98,6 +98,10 @@ class TrackingConfig:
     min_keyframe_template_fraction: float = 0.2
     """``gn_template="keyframe"``: below this fraction of valid keyframe pixels the frame is
     tracked against the rendered map instead (ours)."""
+    min_keyframe_template_overlap: float = 0.7
+    """``gn_template="keyframe"``: when less than this fraction of the keyframe's pixels land in
+    the frame at the motion prior (turns, the keyframe left behind), the frame is tracked
+    against the rendered map instead (ours)."""
     gn_min_width: int = 32
     """Gauss-Newton: pyramid levels narrower than this [px] are skipped (ours; at 64x48 a 16 px
     level aligns to the wrong basin)."""
@@ -391,16 +395,20 @@ class MappingConfig:
     scale_anchor: bool = False
     """Depth-model scale anchor (ours, beyond the paper): every keyframe's alignment measures the
     map's scale against the depth model's, log(median(D_render / D_estimate)); their running mean
-    over *all* keyframes so far is the map's scale error against the model's metric average, and
-    after each keyframe the agent rescales map, keyframes and trajectory about the origin by
-    exp(-``scale_anchor_gain`` x that mean) (``SlamAgent._apply_scale_correction``). Without it
+    or median (``scale_anchor_statistic``) over *all* keyframes so far is the map's scale error
+    against the model's metric average, and after each keyframe the agent rescales map,
+    keyframes and trajectory about the origin by exp(-``scale_anchor_gain`` x that error)
+    (``SlamAgent._apply_scale_correction``). Without it
     the map keeps its first keyframes' scale error (chained by ``align_gain``). Needs a tracker
     that does not itself shorten or stretch the steps (``tracking.gn_template="keyframe"``;
     docs/slam.md "Session 8")."""
     scale_anchor_min_keyframes: int = 5
     """Scale anchor: keyframe alignments needed before the first correction (ours)."""
+    scale_anchor_statistic: str = "mean"
+    """Scale anchor: ``"mean"`` or ``"median"`` of the keyframes' log-scale ratios (ours; the
+    median discounts the depth model's gross close-range failures)."""
     scale_anchor_gain: float = 1.0
-    """Scale anchor: fraction of the measured mean log-scale error removed at each keyframe (ours)."""
+    """Scale anchor: fraction of the measured log-scale error removed at each keyframe (ours)."""
     depth_min_m: float = 0.05
     """Depth estimates below this are treated as invalid when seeding (ours)."""
 
@@ -687,6 +695,7 @@ _CHOICES = {
     ("TrackingConfig", "gn_edge_test"): ("spread", "planar"),
     ("TrackingConfig", "gn_template"): ("render", "keyframe"),
     ("TrackingConfig", "gn_keyframe_depth"): ("planar", "expected", "estimate"),
+    ("MappingConfig", "scale_anchor_statistic"): ("mean", "median"),
     ("MotionPriorConfig", "kind"): ("imu", "constant_velocity", "constant-velocity"),
     ("MotionPriorConfig", "gravity_init"): ("accel_mean", "tracked", "known"),
 }
@@ -746,9 +755,10 @@ def _validate(obj: Any, prefix: str) -> None:
     if isinstance(obj, TrackingConfig):
         if obj.downscale < 1:
             raise ConfigError(f"{prefix}downscale: must be >= 1, got {obj.downscale}")
-        f = obj.min_keyframe_template_fraction
-        if not (math.isfinite(f) and 0.0 <= f <= 1.0):
-            raise ConfigError(f"{prefix}min_keyframe_template_fraction: must be in [0, 1], got {f!r}")
+        for name in ("min_keyframe_template_fraction", "min_keyframe_template_overlap"):
+            f = getattr(obj, name)
+            if not (math.isfinite(f) and 0.0 <= f <= 1.0):
+                raise ConfigError(f"{prefix}{name}: must be in [0, 1], got {f!r}")
 
 
 def load_config(path: str | Path) -> SlamConfig:

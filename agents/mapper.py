@@ -316,7 +316,8 @@ class Mapper:
         c = self.cfg
         if not c.scale_anchor or len(self._scale_log) < max(c.scale_anchor_min_keyframes, 1):
             return None
-        corr = -float(c.scale_anchor_gain) * float(np.mean(self._scale_log))
+        centre = np.median if c.scale_anchor_statistic == "median" else np.mean
+        corr = -float(c.scale_anchor_gain) * float(centre(self._scale_log))
         if not np.isfinite(corr) or abs(corr) < 1e-4:
             return None
         self._scale_log = [x + corr for x in self._scale_log]

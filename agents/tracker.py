@@ -539,7 +539,9 @@ class Tracker:
         obs_pyr = {}
         gain = 1.0
         if keyframe is not None and (keyframe.gray.shape != (intr0.height, intr0.width)
-                                     or keyframe.mask.mean() < cfg.min_keyframe_template_fraction):
+                                     or keyframe.mask.mean() < cfg.min_keyframe_template_fraction
+                                     or self._keyframe_overlap(keyframe, T_cw, intr0)
+                                     < cfg.min_keyframe_template_overlap):
             keyframe = None
         n_ok_fine = None
         for pass_ in range(1 if keyframe is not None else max(cfg.gn_renders, 1)):
@@ -558,7 +560,11 @@ class Tracker:
                     self._vig_obs = (gray_raw, self._world_points(tmpl, T_cw_t, intr0),
                                      tmpl[1] if tmpl[1].shape == gray_raw.shape else None, T_cw_t.copy())
             if pass_ == 0 and cfg.exposure_compensation:
-                gain = self._exposure_gain(gray_full, tmpl[0], tmpl[2])
+                if keyframe is not None:
+                    # the keyframe was seen from elsewhere: compare the same surface points
+                    gain = self._exposure_gain_warped(gray_full, tmpl, T_cw @ se3_inverse(T_cw_t), intr0)
+                else:
+                    gain = self._exposure_gain(gray_full, tmpl[0], tmpl[2])
                 if gain != 1.0:
                     gray_full = (gray_full * np.float32(gain)).astype(np.float32)
             pyr = [tmpl]
@@ -665,6 +671,23 @@ class Tracker:
             coverage = min(float(n_ok_fine) / gray_full.size, coverage)
         return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged, gain, coverage, vig)
 
+    @staticmethod
+    def _keyframe_overlap(kt: KeyframeTemplate, T_cw: np.ndarray, intr: CameraIntrinsics) -> float:
+        """Fraction of the keyframe template's pixels that land inside the image at ``T_cw``
+        (in front of the camera): how much of the keyframe a frame at the prior still sees."""
+        vv, uu = np.nonzero(kt.mask)
+        if len(vv) == 0:
+            return 0.0
+        z = kt.depth[vv, uu].astype(np.float64)
+        X = np.stack([(uu - intr.cx) / intr.fx * z, (vv - intr.cy) / intr.fy * z, z], -1)
+        T = T_cw @ kt.T_world_kf
+        Y = X @ T[:3, :3].T + T[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = intr.fx * Y[:, 0] / Y[:, 2] + intr.cx
+            v = intr.fy * Y[:, 1] / Y[:, 2] + intr.cy
+        inside = (Y[:, 2] > 1e-3) & (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
+        return float(np.mean(inside))
+
     def _world_points(self, tmpl, T_cw, intr: CameraIntrinsics):
         """World points [N, 3] of every ``stride``-th template pixel (vignetting estimator), or None
         when the template is not at the images' resolution."""
@@ -688,7 +711,34 @@ class Tracker:
             return 1.0
         obs = gray_full if gray_full.shape == t_gray.shape else resize_image(gray_full, t_gray.shape[1],
                                                                              t_gray.shape[0])
-        mo, mt = float(obs[t_m].mean()), float(t_gray[t_m].mean())
+        return self._gain_from_means(float(obs[t_m].mean()), float(t_gray[t_m].mean()))
+
+    def _exposure_gain_warped(self, gray_full: np.ndarray, tmpl, T_rel: np.ndarray,
+                              intr: CameraIntrinsics) -> float:
+        """:meth:`_exposure_gain` for a keyframe template seen from another pose: its pixels are
+        warped into the frame with ``T_rel`` (template camera -> frame camera, at the prior) and
+        the frame is sampled there, so both means are over the same surface points."""
+        t_gray, dep, m = tmpl
+        if m.sum() < 0.05 * m.size or gray_full.shape != t_gray.shape:
+            return 1.0
+        vv, uu = np.nonzero(m)
+        z = dep[vv, uu].astype(np.float64)
+        X = np.stack([(uu - intr.cx) / intr.fx * z, (vv - intr.cy) / intr.fy * z, z], -1)
+        Y = X @ T_rel[:3, :3].T + T_rel[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = intr.fx * Y[:, 0] / Y[:, 2] + intr.cx
+            v = intr.fy * Y[:, 1] / Y[:, 2] + intr.cy
+        ok = (Y[:, 2] > 1e-3) & (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
+        if ok.sum() < 0.05 * m.size:
+            return 1.0
+        import cv2
+
+        obs = cv2.remap(gray_full, u[ok].astype(np.float32)[None], v[ok].astype(np.float32)[None],
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
+        return self._gain_from_means(float(obs.mean()), float(t_gray[vv[ok], uu[ok]].mean()))
+
+    def _gain_from_means(self, mo: float, mt: float) -> float:
+        """Gain g with g * frame ~ model from the two means, clamped and with the dead band."""
         if not (mo > 1e-3 and np.isfinite(mt) and mt > 1e-3):
             return 1.0
         g = float(np.clip(mt / mo, self.cfg.exposure_gain_min, self.cfg.exposure_gain_max))

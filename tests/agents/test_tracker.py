@@ -316,6 +316,12 @@ def test_keyframe_template_falls_back_to_the_render_when_it_covers_too_little(sc
     res = trk.track(g, rgb, T_A, keyframe=empty)
     assert res.renders == 1
     assert _errors(res.T_world_cam, T_A)[0] < 3e-3
+    # a keyframe facing the other way (a turn): almost none of it lands in the frame at the prior
+    behind = _keyframe_template(trk, g, T_A @ se3_exp(np.array([0.0, 0.0, 0.0, 0.0, np.pi, 0.0])))
+    assert trk._keyframe_overlap(behind, np.linalg.inv(T_A), INTR) < 0.1
+    assert trk._keyframe_overlap(kt, np.linalg.inv(T_A), INTR) > 0.9
+    assert trk.track(g, rgb, T_A, keyframe=behind).renders == 1
+    assert trk.track(g, rgb, T_A, keyframe=kt).renders == 0
 
 
 def test_gn_template_choices_are_validated():
@@ -331,3 +337,47 @@ def test_gn_template_choices_are_validated():
         SlamConfig.from_dict({"mapping": {"scale_anchor_gain": 0.0}})
     with pytest.raises(ConfigError, match="mapping.scale_anchor_min_keyframes"):
         SlamConfig.from_dict({"mapping": {"scale_anchor_min_keyframes": 0}})
+
+
+def test_the_keyframe_tracking_preset_loads():
+    from pathlib import Path
+
+    from agents.config import load_config
+
+    cfg = load_config(Path(__file__).resolve().parents[2] / "agents" / "configs" / "keyframe_tracking.yaml")
+    assert cfg.tracking.gn_template == "keyframe" and cfg.tracking.gn_keyframe_depth == "estimate"
+    assert cfg.mapping.scale_anchor and cfg.mapping.scale_anchor_statistic == "median"
+    assert cfg.mapping.align_gain == 1.0 and cfg.mapping.planar_depth
+
+
+def test_keyframe_template_exposure_gain_compares_the_same_surface_points(scene):
+    """With a keyframe template the exposure gain is the mean ratio over the keyframe's pixels
+    warped into the frame: the keyframe saw the scene from elsewhere, and where the scene's
+    brightness varies across the view the same-pixel means mistake content for exposure."""
+    from agents.tracker import to_gray
+
+    g, rgb = scene
+    x = g.means.detach()[:, :1]
+    two_tone = GaussianMap(g.means, g.quats, g.log_scales, g.opacity_logits,
+                           (g.colors.detach() * torch.where(x < 0, 1.0, 0.35)).clamp(0, 1))
+    with torch.no_grad():
+        out = render(two_tone, T_A, INTR.K, INTR.width, INTR.height)
+    frame = (out.color.numpy().clip(0, 1) * 255).round().astype(np.uint8)
+    dark = to_gray((frame.astype(np.float32) * 0.6).round().astype(np.uint8))
+    trk = Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="keyframe"), INTR)
+    for yaw, tol in ((-0.2, 0.01), (-0.35, 0.01), (0.35, 0.1)):   # turned towards the bright / dark half
+        kt = _keyframe_template(trk, two_tone, T_A @ se3_exp(np.array([0, 0, 0, 0, yaw, 0])))
+        T_rel = np.linalg.inv(T_A) @ kt.T_world_kf
+        warped = trk._exposure_gain_warped(dark, (kt.gray, kt.depth, kt.mask), T_rel, INTR)
+        same_pixel = trk._exposure_gain(dark, kt.gray, kt.mask)
+        # measured: warped 1.664 / 1.667 / 1.822, same-pixel means 2.195 / 2.788 / 1.377 (truth 1.667)
+        assert warped == pytest.approx(1 / 0.6, rel=tol), (yaw, warped)
+        assert abs(same_pixel - 1 / 0.6) > 1.5 * abs(warped - 1 / 0.6), (yaw, same_pixel, warped)
+    # in tracking: the gain is found and the pose recovered; an unchanged frame keeps gain 1
+    dark_rgb = (rgb.astype(np.float32) * 0.6).round().astype(np.uint8)
+    res = trk.track(g, dark_rgb, T_A @ se3_exp(np.array([0.01, -0.008, 0.005, 0.005, -0.004, 0.006])),
+                    keyframe=_keyframe_template(trk, g))
+    assert res.exposure_gain == pytest.approx(1 / 0.6, rel=0.03)
+    et, er = _errors(res.T_world_cam, T_A)
+    assert et < 6e-3 and er < 0.15, (et, er)
+    assert trk.track(g, rgb, T_A, keyframe=_keyframe_template(trk, g)).exposure_gain == 1.0

@@ -1,0 +1,13 @@
+# Frame-to-keyframe tracking with a depth-model scale anchor (docs/slam.md "Session 8").
+#   cgsim slam --dataset DIR --out OUT --config agents/configs/keyframe_tracking.yaml
+# Not the default: lower ATE on hall fast-straight, slow-straight (five depth seeds) and square,
+# lower Sim(3) error everywhere, but higher on office desk-sweep and the apartment room tour.
+tracking:
+  gn_template: keyframe          # align to the last keyframe's image, not to the map rendered at the prior
+  gn_keyframe_depth: estimate    # with the keyframe's own (scale-aligned) depth estimate
+  min_keyframe_template_overlap: 0.7
+mapping:
+  planar_depth: true             # the alignment reads the map's unbiased planar depth
+  align_gain: 1.0                # new keyframes take the map's scale ...
+  scale_anchor: true             # ... and the map's scale is held to the depth model's median over all keyframes
+  scale_anchor_statistic: median
