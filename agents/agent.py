@@ -16,6 +16,7 @@ from __future__ import annotations
 import threading
 import time
 from contextlib import contextmanager
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,7 @@ class SlamAgent:
         self._stop = False
         self._snapshot = None  # threaded mapping: the map tracking renders (published per step)
         self._kf_template = None  # tracking.gn_template="keyframe": the last keyframe as template
+        self._kf_template_kf = None  # ... and the keyframe it was built from (its pose moves in BA)
         self.scale_corrections: list[dict] = []  # motion_prior.scale_init: {frame, scale} applied
         # tracking.vignetting_compensation: keyframe index -> (raw rgb, exposure gain, vignette
         # params it was corrected with), so early keyframes can be re-corrected
@@ -177,6 +179,18 @@ class SlamAgent:
             self.keyframer.set_last_keyframe(kf.index, kf.T_world_cam, dr, op)
             if self.cfg.tracking.gn_template == "keyframe":
                 self._kf_template = self._keyframe_template(kf, dr, op)
+                self._kf_template_kf = kf
+
+    def _current_kf_template(self):
+        """The keyframe template at its keyframe's current pose: with ``mapping.threaded`` local BA
+        refines the keyframe after the template was built (its depth is in the camera frame)."""
+        kt, kf = self._kf_template, self._kf_template_kf
+        if kt is None or kf is None:
+            return kt
+        T = kf.T_world_cam
+        if not np.array_equal(T, kt.T_world_kf):
+            kt = dataclasses.replace(kt, T_world_kf=np.array(T, dtype=np.float64))
+        return kt
 
     def _keyframe_template(self, kf: Keyframe, dr: np.ndarray, op: np.ndarray):
         """The tracker's keyframe template with the depth ``tracking.gn_keyframe_depth`` names."""
@@ -258,14 +272,14 @@ class SlamAgent:
                                              None if depth_est is None else depth_est.depth,
                                              use_prior=self._inertial_prior(frame),
                                              depth_bias=self.mapper.render_depth_bias,
-                                             keyframe=self._kf_template)
+                                             keyframe=self._current_kf_template())
             else:
                 with self.timer("tracking"), self._lock:
                     res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
                                              None if depth_est is None else depth_est.depth,
                                              use_prior=self._inertial_prior(frame),
                                              depth_bias=self.mapper.render_depth_bias,
-                                             keyframe=self._kf_template)
+                                             keyframe=self._current_kf_template())
             T = res.T_world_cam
             self.last_track = res
         with self.timer("keyframe_decision"):
@@ -319,7 +333,7 @@ class SlamAgent:
         s = take() if take is not None else None
         if s is not None:
             T = self._apply_scale_correction(float(s), T)
-        if decision.is_keyframe:
+        if decision.is_keyframe and self.cfg.mapping.scale_anchor:
             with self._lock:
                 s = self.mapper.take_scale_anchor()
             if s is not None:
@@ -351,7 +365,8 @@ class SlamAgent:
                 self.keyframer._last_points = self.keyframer._last_points * s
             self.mapper.scene_extent *= s
             if self.tracker.vignette is not None:
-                self.tracker.vignette._hist.clear()  # its frame pairs hold poses and depths in the old scale
+                self.tracker.vignette.rescale(s)  # its frame pairs hold poses and depths
+            self.mapper.note_world_rescale(s)
             if self._snapshot is not None:
                 self._snapshot = self.mapper.gmap.detach().clone()
             kt = self._kf_template

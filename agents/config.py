@@ -93,7 +93,8 @@ class TrackingConfig:
     """``gn_template="keyframe"``: the template's depth (ours). ``"planar"``: the map's planar
     rendered depth at the keyframe (unbiased on slanted surfaces; numba backend, else the
     expected depth); ``"expected"``: the map's expected depth, biased short on slanted surfaces,
-    which with a keyframe template shortens every tracked step by the same fraction;
+    which with a keyframe template shortens every tracked step by the same fraction (the
+    mapper's render: planar too with ``mapping.planar_depth``);
     ``"estimate"``: the keyframe's own (scale-aligned) depth-model estimate."""
     min_keyframe_template_fraction: float = 0.2
     """``gn_template="keyframe"``: below this fraction of valid keyframe pixels the frame is
@@ -393,8 +394,10 @@ class MappingConfig:
     slow 5.4 / 6.7 vs 5.9 / 3.7, office 1.4 / 1.5 vs 1.7 / 1.1, apartment tour 29.1 vs 16.7 (seed 1).
     Before the far walls were stored, 0.7 had measured worse (hall fast 143 vs 84 cm)."""
     scale_anchor: bool = False
-    """Depth-model scale anchor (ours, beyond the paper): every keyframe's alignment measures the
-    map's scale against the depth model's, log(median(D_render / D_estimate)); their running mean
+    """Depth-model scale anchor (ours, beyond the paper): every keyframe's depth alignment
+    (``align_depth_scale``, which it needs) measures the map's scale against the depth model's,
+    log(median(D_render / D_estimate) / render bias), kept when within ``align_max_correction``;
+    their running mean
     or median (``scale_anchor_statistic``) over *all* keyframes so far is the map's scale error
     against the model's metric average, and after each keyframe the agent rescales map,
     keyframes and trajectory about the origin by exp(-``scale_anchor_gain`` x that error)

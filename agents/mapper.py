@@ -312,7 +312,8 @@ class Mapper:
 
     def take_scale_anchor(self) -> float | None:
         """The world rescale factor the scale anchor asks for now (``mapping.scale_anchor``), or
-        None. The stored log-ratios are shifted as if it were applied: the caller must apply it."""
+        None. The caller applies it (``SlamAgent._apply_scale_correction``, which reports every
+        world rescale back through :meth:`note_world_rescale`)."""
         c = self.cfg
         if not c.scale_anchor or len(self._scale_log) < max(c.scale_anchor_min_keyframes, 1):
             return None
@@ -320,8 +321,13 @@ class Mapper:
         corr = -float(c.scale_anchor_gain) * float(centre(self._scale_log))
         if not np.isfinite(corr) or abs(corr) < 1e-4:
             return None
-        self._scale_log = [x + corr for x in self._scale_log]
         return float(np.exp(corr))
+
+    def note_world_rescale(self, s: float) -> None:
+        """The world (map, keyframes, trajectory) was scaled by ``s``: the recorded map-vs-model
+        log-scales move with it."""
+        ls = float(np.log(s))
+        self._scale_log = [x + ls for x in self._scale_log]
 
     @property
     def render_depth_bias(self) -> float:

@@ -53,7 +53,8 @@ __all__ = ["Tracker", "TrackResult", "KeyframeTemplate", "VignetteEstimator", "o
 class KeyframeTemplate:
     """The last keyframe as a Gauss-Newton template (``tracking.gn_template="keyframe"``):
     T_world_kf [4, 4], gray [H, W] float32 (the keyframe image as the map holds it), depth [H, W]
-    (the map rendered at the keyframe), mask [H, W] bool (pixels to warp)."""
+    at the keyframe's pose (``tracking.gn_keyframe_depth``), mask [H, W] bool (pixels to warp),
+    all at the tracking resolution."""
 
     T_world_kf: np.ndarray
     gray: np.ndarray
@@ -86,6 +87,17 @@ def to_gray(rgb: np.ndarray) -> np.ndarray:
     x = np.asarray(rgb)
     x = x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
     return (0.299 * x[..., 0] + 0.587 * x[..., 1] + 0.114 * x[..., 2]).astype(np.float32)
+
+
+def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``img`` [H, W] sampled at pixel coordinates (u, v) inside [0, W-1] x [0, H-1], bilinear."""
+    h, w = img.shape
+    x0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
+    y0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
+    fx, fy = u - x0, v - y0
+    a, b = img[y0, x0], img[y0, x0 + 1]
+    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
 
 
 def resize_image(img: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -250,6 +262,19 @@ class VignetteEstimator:
         self._hist.append((gray_raw, gm, T_cw, None if depth is None else np.asarray(depth, np.float32),
                            T_cw if T_cw_depth is None else np.asarray(T_cw_depth, np.float64).copy()))
         return added
+
+    def rescale(self, s: float) -> None:
+        """The world was scaled by ``s`` about its origin: scale the remembered frames' poses and
+        depths with it (``SlamAgent._apply_scale_correction``)."""
+        from collections import deque
+
+        out = deque(maxlen=self.lag)
+        for gray_raw, gm, T_cw, depth, T_cw_depth in self._hist:
+            T_cw, T_cw_depth = T_cw.copy(), T_cw_depth.copy()
+            T_cw[:3, 3] *= s
+            T_cw_depth[:3, 3] *= s
+            out.append((gray_raw, gm, T_cw, None if depth is None else depth * np.float32(s), T_cw_depth))
+        self._hist = out
 
     def _visible(self, P_w, depth, T_cw):
         """Points whose depth in the view ``T_cw`` agrees with the rendered ``depth`` there (3 %)."""
@@ -445,8 +470,18 @@ class Tracker:
         rendered at the keyframe's pose ``T_world_kf``; pixels the map does not cover opaquely
         and occlusion edges are dropped as in the rendered template."""
         dep = np.asarray(depth, dtype=np.float32)
-        return KeyframeTemplate(np.asarray(T_world_kf, dtype=np.float64).copy(), to_gray(rgb), dep,
-                                self._template_mask(dep, np.asarray(opacity)))
+        op = np.asarray(opacity)
+        gray = to_gray(rgb)
+        intr0 = self._level_intrinsics(self.cfg.downscale)
+        if gray.shape != (intr0.height, intr0.width):   # tracking.downscale > 1
+            import cv2
+
+            size = (intr0.width, intr0.height)
+            gray = resize_image(gray, intr0.width, intr0.height)
+            dep = cv2.resize(dep, size, interpolation=cv2.INTER_NEAREST)
+            op = cv2.resize(op.astype(np.float32), size, interpolation=cv2.INTER_NEAREST)
+        return KeyframeTemplate(np.asarray(T_world_kf, dtype=np.float64).copy(), gray, dep,
+                                self._template_mask(dep, op))
 
     def _template_mask(self, dep: np.ndarray, op: np.ndarray) -> np.ndarray:
         """Template pixels to warp: opaque in the map, a valid depth, not on an occlusion edge."""
@@ -552,7 +587,7 @@ class Tracker:
                 tmpl = self._template(gmap, T_cw, intr0)
                 T_cw_t = T_cw.copy()
                 renders += 1
-            if depth_scale != 1.0:
+            if depth_scale != 1.0 and keyframe is None:   # the bias is the expected render's
                 tmpl = (tmpl[0], tmpl[1] * np.float32(depth_scale), tmpl[2])
             if pass_ == 0:
                 coverage = float(np.mean(tmpl[2]))
@@ -731,11 +766,8 @@ class Tracker:
         ok = (Y[:, 2] > 1e-3) & (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
         if ok.sum() < 0.05 * m.size:
             return 1.0
-        import cv2
-
-        obs = cv2.remap(gray_full, u[ok].astype(np.float32)[None], v[ok].astype(np.float32)[None],
-                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[0]
-        return self._gain_from_means(float(obs.mean()), float(t_gray[vv[ok], uu[ok]].mean()))
+        return self._gain_from_means(float(_bilinear(gray_full, u[ok], v[ok]).mean()),
+                                     float(t_gray[vv[ok], uu[ok]].mean()))
 
     def _gain_from_means(self, mo: float, mt: float) -> float:
         """Gain g with g * frame ~ model from the two means, clamped and with the dead band."""

@@ -131,11 +131,14 @@ def test_keyframe_template_tracking_and_scale_anchor_run_end_to_end(dataset, tmp
                  record=False)
     assert m["ate_rmse_m"] < 0.03, m["ate_rmse_m"]   # measured 2.1 cm (default 2.6, oracle depth)
     seq = load_sequence(dataset)
-    cfg = cfg.replace(depth={"model": "oracle"})
+    cfg = cfg.replace(depth={"model": "oracle"}, mapping={"scale_anchor_min_keyframes": 1})
     agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, depth_model_from_config(cfg.depth), motion_prior="imu")
     T = None
-    for i in range(3):
+    for i in range(len(seq)):
         T = agent.process(seq.frame(i), seq.ground_truth(i))
+    # the anchor fired at the second keyframe (the map's render bias against exact depth)
+    assert len(agent.keyframes) >= 2 and agent.scale_corrections, agent.scale_corrections
+    assert all(0.8 < c["scale"] < 1.25 for c in agent.scale_corrections)
     kt = agent._kf_template
     assert kt is not None and kt.mask.any()
     T2 = agent._apply_scale_correction(1.1, T)

@@ -196,6 +196,8 @@ def test_scale_anchor_measures_the_maps_scale_against_the_depth_model_and_asks_t
     s = m.take_scale_anchor()
     assert s == pytest.approx(np.exp(-np.mean(logs)), rel=1e-9)
     assert 1 / 1.08 < s < 1.0
+    assert m.take_scale_anchor() == pytest.approx(s, rel=1e-12)   # asked again until applied
+    m.note_world_rescale(s)                                  # what SlamAgent._apply_scale_correction reports
     assert np.mean(m._scale_log) == pytest.approx(0.0, abs=1e-12)
     assert m.take_scale_anchor() is None                     # nothing left to correct
     half = Mapper(MappingConfig(iterations_per_keyframe=0, scale_anchor=True, scale_anchor_min_keyframes=1,

@@ -381,3 +381,27 @@ def test_keyframe_template_exposure_gain_compares_the_same_surface_points(scene)
     et, er = _errors(res.T_world_cam, T_A)
     assert et < 6e-3 and er < 0.15, (et, er)
     assert trk.track(g, rgb, T_A, keyframe=_keyframe_template(trk, g)).exposure_gain == 1.0
+
+
+def test_exposure_gain_warped_on_a_large_image_and_vignette_history_rescale():
+    """The warped gain samples any number of pixels (640x480 here), and a world rescale scales the
+    vignetting estimator's remembered poses and depths instead of dropping them."""
+    from agents.tracker import KeyframeTemplate, VignetteEstimator
+
+    intr = CameraIntrinsics.from_fov(640, 480, 60.0)
+    trk = Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="keyframe"), intr)
+    rng = np.random.default_rng(0)
+    gray = rng.uniform(0.2, 0.8, (480, 640)).astype(np.float32)
+    kt = KeyframeTemplate(np.eye(4), gray, np.full((480, 640), 2.0, np.float32), np.ones((480, 640), bool))
+    assert trk._exposure_gain_warped(gray * np.float32(0.5), (kt.gray, kt.depth, kt.mask), np.eye(4), intr) \
+        == pytest.approx(2.0, rel=1e-5)
+    vig = VignetteEstimator(INTR, 2, 0.1)
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.2, 0.3]
+    vig._hist.append((np.zeros((48, 64), np.float32), None, T.copy(), np.full((48, 64), 1.5, np.float32), T.copy()))
+    vig.rescale(2.0)
+    _, _, T2, d2, Td2 = vig._hist[0]
+    np.testing.assert_allclose(T2[:3, 3], [0.2, -0.4, 0.6])
+    np.testing.assert_allclose(Td2[:3, 3], [0.2, -0.4, 0.6])
+    np.testing.assert_allclose(T2[:3, :3], np.eye(3))
+    assert np.all(d2 == 3.0) and len(vig._hist) == 1
