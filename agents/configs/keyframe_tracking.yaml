@@ -1,7 +1,8 @@
 # Frame-to-keyframe tracking with a depth-model scale anchor (docs/slam.md "Session 8").
 #   cgsim slam --dataset DIR --out OUT --config agents/configs/keyframe_tracking.yaml
-# Not the default: lower ATE on hall fast-straight, slow-straight (five depth seeds) and square,
-# lower Sim(3) error everywhere, but higher on office desk-sweep and the apartment room tour.
+# Not the default: lower mean ATE on hall fast-straight (three of five depth seeds under 5 cm),
+# slow-straight and square, lower Sim(3) error on the hall, but higher on office desk-sweep and a
+# little higher on the apartment room tour (there the same tracker without the anchor is best).
 tracking:
   gn_template: keyframe          # align to the last keyframe's image, not to the map rendered at the prior
   gn_keyframe_depth: estimate    # with the keyframe's own (scale-aligned) depth estimate
