@@ -409,7 +409,8 @@ class MappingConfig:
     """Scale anchor: keyframe alignments needed before the first correction (ours)."""
     scale_anchor_statistic: str = "mean"
     """Scale anchor: ``"mean"`` or ``"median"`` of the keyframes' log-scale ratios (ours; the
-    median discounts the depth model's gross close-range failures)."""
+    median discounts single keyframes whose estimate is far off, e.g. +14 % at one keyframe of
+    hall fast-straight, depth seed 2)."""
     scale_anchor_gain: float = 1.0
     """Scale anchor: fraction of the measured log-scale error removed at each keyframe (ours)."""
     depth_min_m: float = 0.05
