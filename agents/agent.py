@@ -102,7 +102,7 @@ class SlamAgent:
         self._snapshot = None  # threaded mapping: the map tracking renders (published per step)
         self._kf_template = None  # tracking.gn_template="keyframe": the last keyframe as template
         self._kf_template_kf = None  # ... and the keyframe it was built from (its pose moves in BA)
-        self.scale_corrections: list[dict] = []  # motion_prior.scale_init: {frame, scale} applied
+        self.scale_corrections: list[dict] = []  # world rescales applied (scale_init, scale anchor): {frame, scale}
         # tracking.vignetting_compensation: keyframe index -> (raw rgb, exposure gain, vignette
         # params it was corrected with), so early keyframes can be re-corrected
         self._kf_raw: dict[int, tuple] = {}

@@ -227,7 +227,12 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "motion_prior": cfg.motion_prior.kind,
         # motion_prior.scale_init: the estimate (scale, std, chi2, intervals, applied) or None
         "scale_init": getattr(agent.prior, "scale_estimate", None),
+        # world rescales applied (scale_init, mapping.scale_anchor): their count and product
+        "scale_corrections": {"count": len(agent.scale_corrections),
+                              "product": float(np.prod([c["scale"] for c in agent.scale_corrections]))
+                              if agent.scale_corrections else 1.0},
         "tracking_method": cfg.tracking.method,
+        "tracking_template": cfg.tracking.gn_template,
         "mapping_steps": agent.mapper.stats.steps,
         "dataset": str(dataset_dir),
     })

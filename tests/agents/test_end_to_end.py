@@ -126,12 +126,16 @@ def test_keyframe_template_tracking_and_scale_anchor_run_end_to_end(dataset, tmp
 
     cfg = SlamConfig().replace(tracking={"gn_template": "keyframe"},
                                mapping={"iterations_per_keyframe": 8, "scale_anchor": True,
-                                        "scale_anchor_min_keyframes": 2})
+                                        "scale_anchor_min_keyframes": 1})
     m = run_slam(dataset, tmp_path / "run", cfg, depth_model="oracle", motion_prior="imu", progress=False,
                  record=False)
     assert m["ate_rmse_m"] < 0.03, m["ate_rmse_m"]   # measured 2.1 cm (default 2.6, oracle depth)
+    saved = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert saved["tracking_template"] == "keyframe"
+    sc = saved["scale_corrections"]                   # the anchor fired and metrics.json says so
+    assert sc["count"] >= 1 and 0.8 < sc["product"] < 1.25 and sc["product"] != 1.0, sc
     seq = load_sequence(dataset)
-    cfg = cfg.replace(depth={"model": "oracle"}, mapping={"scale_anchor_min_keyframes": 1})
+    cfg = cfg.replace(depth={"model": "oracle"})
     agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, depth_model_from_config(cfg.depth), motion_prior="imu")
     T = None
     for i in range(len(seq)):
