@@ -193,16 +193,14 @@ class SlamAgent:
         return kt
 
     def _keyframe_template(self, kf: Keyframe, dr: np.ndarray, op: np.ndarray):
-        """The tracker's keyframe template with the depth ``tracking.gn_keyframe_depth`` names."""
-        from cgsim.splat.rasterize import planar_depth_available
-
+        """The tracker's keyframe template with the depth ``tracking.gn_keyframe_depth`` names
+        (``dr`` is the mapper's render at the keyframe)."""
         src = self.cfg.tracking.gn_keyframe_depth
         if src == "estimate":
             dr = np.asarray(kf.depth, dtype=np.float32)
-        elif src == "planar" and not self.cfg.mapping.planar_depth \
-                and planar_depth_available(self.mapper.backend, self.mapper.gmap.means.device):
-            with self._lock, torch.no_grad():
-                dr = self.mapper._render(kf.T_world_cam, depth_mode="planar").depth.cpu().numpy()
+        elif src == "planar" and not self.cfg.mapping.planar_depth and self.mapper.planar_depth_available:
+            with self._lock:
+                dr = self.mapper.render(kf.T_world_cam, planar=True).depth.cpu().numpy()
         return self.tracker.keyframe_template(kf.T_world_cam, kf.rgb, dr, op)
 
     def _start_worker(self) -> None:
@@ -373,7 +371,8 @@ class SlamAgent:
             if kt is not None:
                 T_kf = kt.T_world_kf.copy()
                 T_kf[:3, 3] *= s
-                self._kf_template = type(kt)(T_kf, kt.gray, (kt.depth * np.float32(s)).astype(np.float32), kt.mask)
+                self._kf_template = dataclasses.replace(kt, T_world_kf=T_kf,
+                                                        depth=(kt.depth * np.float32(s)).astype(np.float32))
         T = np.asarray(T_last, dtype=np.float64).copy()
         T[:3, 3] *= s
         self.prior.rescale(s, T)

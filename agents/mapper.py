@@ -211,13 +211,18 @@ class Mapper:
         return render(self.gmap, np.asarray(T_world_cam, dtype=np.float64), intr.K, intr.width,
                       intr.height, backend=self.backend, **kw)
 
-    def render(self, T_world_cam):
-        """Render the current map (no grad) -> RenderOutput; its depth is the planar depth with
-        ``mapping.planar_depth``."""
+    @property
+    def planar_depth_available(self) -> bool:
+        """Can this map's backend render the planar depth (numba only)?"""
         from cgsim.splat.rasterize import planar_depth_available
 
-        planar = self.cfg.planar_depth and planar_depth_available(self.backend, self.gmap.means.device)
-        kw = {"depth_mode": "planar"} if planar else {}
+        return planar_depth_available(self.backend, self.gmap.means.device)
+
+    def render(self, T_world_cam, planar: bool | None = None):
+        """Render the current map (no grad) -> RenderOutput; its depth is the planar depth with
+        ``planar`` (default ``mapping.planar_depth``) where the backend has it."""
+        planar = self.cfg.planar_depth if planar is None else planar
+        kw = {"depth_mode": "planar"} if planar and self.planar_depth_available else {}
         with torch.no_grad():
             return self._render(T_world_cam, **kw)
 
@@ -295,11 +300,12 @@ class Mapper:
         # the last keyframes at their own poses (note_render).
         bias = float(np.median(self._render_bias[-5:])) if self._render_bias else 1.0
         s = float(np.median(ratio)) / bias
-        if not np.isfinite(s) or s <= 0:
+        if not np.isfinite(s):
             return
-        if abs(np.log(s)) <= np.log1p(c.align_max_correction):
-            self._scale_log.append(float(np.log(s)))
-        if c.align_reject and abs(np.log(s)) > np.log1p(c.align_max_correction):
+        beyond = abs(np.log(s)) > np.log1p(c.align_max_correction)
+        if not beyond:
+            self._scale_log.append(float(np.log(s)))   # mapping.scale_anchor
+        if c.align_reject and beyond:
             # far beyond the depth model's scale error: the map or the pose is wrong here, not
             # the estimate; trust the metric estimate as is (ours)
             kf.depth_scale = 1.0

@@ -35,6 +35,7 @@ The pose convention is that of the render contract: the camera used is
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,6 +45,7 @@ from cgsim.geometry import se3_exp, se3_inverse
 from cgsim.types import CameraIntrinsics
 
 from .config import TrackingConfig
+from .keyframer import backproject_depth, project_points
 
 __all__ = ["Tracker", "TrackResult", "KeyframeTemplate", "VignetteEstimator", "opacity_mask", "to_gray", "resize_image",
            "radius2_map"]
@@ -95,9 +97,14 @@ def _bilinear(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     x0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2)
     y0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2)
     fx, fy = u - x0, v - y0
-    a, b = img[y0, x0], img[y0, x0 + 1]
-    c, d = img[y0 + 1, x0], img[y0 + 1, x0 + 1]
-    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+    return ((1 - fx) * (1 - fy) * img[y0, x0] + fx * (1 - fy) * img[y0, x0 + 1]
+            + (1 - fx) * fy * img[y0 + 1, x0] + fx * fy * img[y0 + 1, x0 + 1])
+
+
+def _overlap(warp) -> float:
+    """Fraction of a :meth:`Tracker._warp_template` result's pixels inside the frame (0 if none)."""
+    inside = warp[3]
+    return float(np.mean(inside)) if len(inside) else 0.0
 
 
 def resize_image(img: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -193,8 +200,6 @@ class VignetteEstimator:
 
     def __init__(self, intr: CameraIntrinsics, lag: int = 4, prior_sigma: float = 0.1, n_eff: float = 200.0,
                  grad_scale: float = 0.03, stride: int = 2):
-        from collections import deque
-
         self.intr = intr
         self.lag = max(int(lag), 1)
         self.H = np.eye(2) / max(prior_sigma, 1e-6) ** 2
@@ -219,23 +224,14 @@ class VignetteEstimator:
 
     def _sample(self, img, gm, P_w, T_cw):
         """Project world points P_w [N, 3] with T_cw; bilinear samples of img and gm, r^2, valid."""
-        from .keyframer import project_points
-
         u, v, _, ok = project_points(P_w, T_cw, self.intr)
         h, w = img.shape
         ok &= (u >= 1) & (u <= w - 2) & (v >= 1) & (v <= h - 2)
         u, v = np.where(ok, u, 1.0), np.where(ok, v, 1.0)
-        x0, y0 = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-        fx_, fy_ = u - x0, v - y0
-
-        def bil(a):
-            return ((1 - fx_) * (1 - fy_) * a[y0, x0] + fx_ * (1 - fy_) * a[y0, x0 + 1]
-                    + (1 - fx_) * fy_ * a[y0 + 1, x0] + fx_ * fy_ * a[y0 + 1, x0 + 1])
-
         cx, cy = self.intr.cx, self.intr.cy
         rmax2 = max((px - cx) ** 2 + (py - cy) ** 2 for px in (0, w - 1) for py in (0, h - 1))
         r2 = ((u - cx) ** 2 + (v - cy) ** 2) / rmax2
-        return bil(img), bil(gm), r2, ok
+        return _bilinear(img, u, v), _bilinear(gm, u, v), r2, ok
 
     @staticmethod
     def _rel_grad(gray):
@@ -266,8 +262,6 @@ class VignetteEstimator:
     def rescale(self, s: float) -> None:
         """The world was scaled by ``s`` about its origin: scale the remembered frames' poses and
         depths with it (``SlamAgent._apply_scale_correction``)."""
-        from collections import deque
-
         out = deque(maxlen=self.lag)
         for gray_raw, gm, T_cw, depth, T_cw_depth in self._hist:
             T_cw, T_cw_depth = T_cw.copy(), T_cw_depth.copy()
@@ -564,7 +558,7 @@ class Tracker:
                 gray_full = (gray_full * self.vignette.correction()).astype(np.float32)
         T_cw = se3_inverse(np.asarray(T_init, dtype=np.float64))
         T_wc_prior = np.asarray(T_init, dtype=np.float64)  # inverse of the prior T_cw
-        gmap = gmap.detach() if gmap is not None else None
+        gmap = gmap.detach()
         renders = 0
         iters = 0
         loss = float("nan")
@@ -573,10 +567,11 @@ class Tracker:
         intr0 = self._level_intrinsics(cfg.downscale)
         obs_pyr = {}
         gain = 1.0
-        if keyframe is not None and (keyframe.gray.shape != (intr0.height, intr0.width)
-                                     or keyframe.mask.mean() < cfg.min_keyframe_template_fraction
-                                     or self._keyframe_overlap(keyframe, T_cw, intr0)
-                                     < cfg.min_keyframe_template_overlap):
+        kf_warp = None  # the keyframe's pixels warped into the frame at the prior
+        if keyframe is not None and (keyframe.gray.shape == (intr0.height, intr0.width)
+                                     and keyframe.mask.mean() >= cfg.min_keyframe_template_fraction):
+            kf_warp = self._warp_template(keyframe.depth, keyframe.mask, T_cw @ keyframe.T_world_kf, intr0)
+        if kf_warp is None or _overlap(kf_warp) < cfg.min_keyframe_template_overlap:
             keyframe = None
         n_ok_fine = None
         for pass_ in range(1 if keyframe is not None else max(cfg.gn_renders, 1)):
@@ -597,7 +592,7 @@ class Tracker:
             if pass_ == 0 and cfg.exposure_compensation:
                 if keyframe is not None:
                     # the keyframe was seen from elsewhere: compare the same surface points
-                    gain = self._exposure_gain_warped(gray_full, tmpl, T_cw @ se3_inverse(T_cw_t), intr0)
+                    gain = self._exposure_gain_warped(gray_full, tmpl, None, intr0, warp=kf_warp)
                 else:
                     gain = self._exposure_gain(gray_full, tmpl[0], tmpl[2])
                 if gain != 1.0:
@@ -707,21 +702,19 @@ class Tracker:
         return TrackResult(se3_inverse(T_cw), loss, iters, renders, converged, gain, coverage, vig)
 
     @staticmethod
-    def _keyframe_overlap(kt: KeyframeTemplate, T_cw: np.ndarray, intr: CameraIntrinsics) -> float:
+    def _warp_template(depth: np.ndarray, mask: np.ndarray, T_rel: np.ndarray, intr: CameraIntrinsics):
+        """A template's ``mask`` pixels back-projected with ``depth`` and moved by ``T_rel``
+        (template camera -> frame camera) -> (vu [N, 2] template pixels, u, v in the frame,
+        inside: in front of the camera and within the image)."""
+        X, vu = backproject_depth(depth, intr, mask)
+        u, v, _, ok = project_points(X, T_rel, intr)
+        inside = ok & (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
+        return vu, u, v, inside
+
+    def _keyframe_overlap(self, kt: KeyframeTemplate, T_cw: np.ndarray, intr: CameraIntrinsics) -> float:
         """Fraction of the keyframe template's pixels that land inside the image at ``T_cw``
         (in front of the camera): how much of the keyframe a frame at the prior still sees."""
-        vv, uu = np.nonzero(kt.mask)
-        if len(vv) == 0:
-            return 0.0
-        z = kt.depth[vv, uu].astype(np.float64)
-        X = np.stack([(uu - intr.cx) / intr.fx * z, (vv - intr.cy) / intr.fy * z, z], -1)
-        T = T_cw @ kt.T_world_kf
-        Y = X @ T[:3, :3].T + T[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = intr.fx * Y[:, 0] / Y[:, 2] + intr.cx
-            v = intr.fy * Y[:, 1] / Y[:, 2] + intr.cy
-        inside = (Y[:, 2] > 1e-3) & (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
-        return float(np.mean(inside))
+        return _overlap(self._warp_template(kt.depth, kt.mask, T_cw @ kt.T_world_kf, intr))
 
     def _world_points(self, tmpl, T_cw, intr: CameraIntrinsics):
         """World points [N, 3] of every ``stride``-th template pixel (vignetting estimator), or None
@@ -748,26 +741,20 @@ class Tracker:
                                                                              t_gray.shape[0])
         return self._gain_from_means(float(obs[t_m].mean()), float(t_gray[t_m].mean()))
 
-    def _exposure_gain_warped(self, gray_full: np.ndarray, tmpl, T_rel: np.ndarray,
-                              intr: CameraIntrinsics) -> float:
+    def _exposure_gain_warped(self, gray_full: np.ndarray, tmpl, T_rel: np.ndarray | None,
+                              intr: CameraIntrinsics, warp=None) -> float:
         """:meth:`_exposure_gain` for a keyframe template seen from another pose: its pixels are
-        warped into the frame with ``T_rel`` (template camera -> frame camera, at the prior) and
-        the frame is sampled there, so both means are over the same surface points."""
+        warped into the frame with ``T_rel`` (template camera -> frame camera, at the prior; or
+        ``warp``, :meth:`_warp_template`'s result for it) and the frame is sampled there, so both
+        means are over the same surface points."""
         t_gray, dep, m = tmpl
         if m.sum() < 0.05 * m.size or gray_full.shape != t_gray.shape:
             return 1.0
-        vv, uu = np.nonzero(m)
-        z = dep[vv, uu].astype(np.float64)
-        X = np.stack([(uu - intr.cx) / intr.fx * z, (vv - intr.cy) / intr.fy * z, z], -1)
-        Y = X @ T_rel[:3, :3].T + T_rel[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = intr.fx * Y[:, 0] / Y[:, 2] + intr.cx
-            v = intr.fy * Y[:, 1] / Y[:, 2] + intr.cy
-        ok = (Y[:, 2] > 1e-3) & (u >= 0) & (u <= intr.width - 1) & (v >= 0) & (v <= intr.height - 1)
+        vu, u, v, ok = warp if warp is not None else self._warp_template(dep, m, T_rel, intr)
         if ok.sum() < 0.05 * m.size:
             return 1.0
         return self._gain_from_means(float(_bilinear(gray_full, u[ok], v[ok]).mean()),
-                                     float(t_gray[vv[ok], uu[ok]].mean()))
+                                     float(t_gray[vu[ok, 0], vu[ok, 1]].mean()))
 
     def _gain_from_means(self, mo: float, mt: float) -> float:
         """Gain g with g * frame ~ model from the two means, clamped and with the dead band."""
