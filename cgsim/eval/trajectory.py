@@ -625,7 +625,10 @@ def rotation_breakdown(T_est: np.ndarray, T_ref: np.ndarray, align: AlignMode = 
     T_al, _, _ = align_trajectory(T_est, T_ref, align)
     R_ref = np.asarray(T_ref, dtype=np.float64)[:, :3, :3]
     dR = T_al[:, :3, :3] @ np.transpose(R_ref, (0, 2, 1))
-    tilt = np.degrees(np.arccos(np.clip((dR @ up) @ up, -1.0, 1.0)))
+    v = dR @ up
+    # atan2(|v x up|, v . up), not arccos(v . up): arccos loses half the digits near 0 (a
+    # 1e-16 rounding in the dot product reads as 1e-6 deg of tilt)
+    tilt = np.degrees(np.arctan2(np.linalg.norm(np.cross(v, up), axis=-1), v @ up))
     q = rotmat_to_quat(dR)  # (w, x, y, z)
     twist = 2.0 * np.arctan2(q[:, 1:] @ up, q[:, 0])
     heading = np.degrees(np.abs((twist + np.pi) % (2.0 * np.pi) - np.pi))

@@ -296,7 +296,8 @@ def test_rpe_delta_in_seconds():
     pairs = rpe_pairs(T, delta=1.0, delta_unit="s", t=t)
     np.testing.assert_array_equal(pairs, [[0, 30], [30, 60], [60, 90]])
     r = rpe(T, T, delta=0.5, delta_unit="s", t=t)
-    assert r.trans_rmse == 0.0 and r.num_pairs == 6
+    # T against itself: zero up to rounding (the SE(3) inverse-product is not bit-exact on every BLAS)
+    assert r.trans_rmse < 1e-12 and r.rot_rmse < 1e-6 and r.num_pairs == 6
     with pytest.raises(ValueError, match="timestamps"):
         rpe(T, T, delta=0.5, delta_unit="s")
 
