@@ -96,6 +96,12 @@ class SlamAgent:
         self.depth_calls = 0
         self.last_track = None
         self._lock = threading.RLock()
+        # mapping.threaded_preempt: set while this (the tracking) thread waits for or holds the
+        # map lock; the mapping thread then ends its keyframe schedule at the next step
+        self._claim_event = threading.Event()
+        self._claims = 0
+        # threaded mapping: keyframe schedules started, completed, dropped unstarted (preempt), steps run
+        self.preempt_stats = {"schedules": 0, "completed": 0, "dropped": 0, "steps": 0}
         self._worker: threading.Thread | None = None
         self._queue: list[Keyframe] = []
         self._stop = False
@@ -155,11 +161,26 @@ class SlamAgent:
         self.depth_calls += 1
         return self.depth_model.estimate(frame.rgb, self.intr.K, gt_depth=gt_depth)
 
+    @contextmanager
+    def _map_lock(self):
+        """The map lock, taken by the tracking thread. With ``mapping.threaded_preempt`` the
+        mapping thread sees the claim and stops its running keyframe schedule after the step in
+        progress, so a keyframe insertion waits one mapping step, not a whole schedule."""
+        self._claims += 1
+        self._claim_event.set()
+        try:
+            with self._lock:
+                yield
+        finally:
+            self._claims -= 1
+            if self._claims == 0:
+                self._claim_event.clear()
+
     def _insert_keyframe(self, kf: Keyframe) -> None:
         if self.cfg.mapping.threaded:
             # the keyframe is registered (and seeded) right away so frames can reference it;
             # its optimisation steps run in the background, interleaved with tracking
-            with self.timer("mapping"), self._lock:
+            with self.timer("mapping"), self._map_lock():
                 self.mapper.add_keyframe(kf, optimize=False)
                 self._queue.append(kf)
                 self._publish()
@@ -172,7 +193,7 @@ class SlamAgent:
 
     def _set_last_kf(self, kf: Keyframe) -> None:
         with self.timer("keyframe_render"):
-            with self._lock:
+            with self._map_lock():
                 out = self.mapper.render(kf.T_world_cam)
             dr, op = out.depth.cpu().numpy(), out.opacity.cpu().numpy()
             self.mapper.note_render(kf, dr, op)
@@ -199,7 +220,7 @@ class SlamAgent:
         if src == "estimate":
             dr = np.asarray(kf.depth, dtype=np.float32)
         elif src == "planar" and not self.cfg.mapping.planar_depth and self.mapper.planar_depth_available:
-            with self._lock:
+            with self._map_lock():
                 dr = self.mapper.render(kf.T_world_cam, planar=True).depth.cpu().numpy()
         return self.tracker.keyframe_template(kf.T_world_cam, kf.rgb, dr, op)
 
@@ -207,17 +228,39 @@ class SlamAgent:
         if self._worker is not None and self._worker.is_alive():
             return
 
+        preempt = self.cfg.mapping.threaded_preempt
+        n_kf = self.cfg.mapping.iterations_per_keyframe
+        st = self.preempt_stats
+
         def loop():
+            remaining = 0  # steps left of the current keyframe's schedule (preempt: resumed after a claim)
             while True:
+                while preempt and self._claim_event.is_set():
+                    time.sleep(0.0005)  # the tracking thread goes first (a keyframe insertion, a render)
                 with self._lock:
-                    if not self._queue:
+                    if self._queue:
+                        if preempt:
+                            # real time: the newest keyframe's schedule; older unstarted ones are dropped
+                            st["dropped"] += len(self._queue) - 1
+                            self._queue.clear()
+                        else:
+                            self._queue.pop(0)
+                        remaining = n_kf
+                        st["schedules"] += 1
+                    elif remaining <= 0:
                         self._worker = None
                         return
-                    self._queue.pop(0)
-                # the keyframe's whole schedule in one call (coarse-to-fine, one BA pose optimiser),
-                # as in the synchronous mode; tracking renders the published snapshot meanwhile
-                with self._lock, self.timer("mapping_thread"):
-                    self.mapper.optimize(self.cfg.mapping.iterations_per_keyframe, step_hook=self._publish)
+                    # the keyframe's schedule in one call (coarse-to-fine, one BA pose optimiser), as
+                    # in the synchronous mode; tracking renders the published snapshot meanwhile
+                    with self.timer("mapping_thread"):
+                        steps0 = self.mapper.stats.steps
+                        self.mapper.optimize(remaining, step_hook=self._publish,
+                                             should_stop=self._claim_event.is_set if preempt else None)
+                        done = self.mapper.stats.steps - steps0
+                    st["steps"] += done
+                    remaining = remaining - done if done > 0 else 0  # 0 steps: the step budget is spent
+                    if remaining == 0:
+                        st["completed"] += 1
 
         self._worker = threading.Thread(target=loop, name="cgsim-mapper", daemon=True)
         self._worker.start()
@@ -272,7 +315,7 @@ class SlamAgent:
                                              depth_bias=self.mapper.render_depth_bias,
                                              keyframe=self._current_kf_template())
             else:
-                with self.timer("tracking"), self._lock:
+                with self.timer("tracking"), self._map_lock():
                     res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
                                              None if depth_est is None else depth_est.depth,
                                              use_prior=self._inertial_prior(frame),
@@ -304,7 +347,7 @@ class SlamAgent:
                 # the current one (their raw image and exposure gain are kept for that)
                 p_now = vig.params.copy()
                 kf_raw = self._kf_raw
-                with self._lock:
+                with self._map_lock():
                     for old_kf in self.keyframes:
                         ent = kf_raw.get(old_kf.index)
                         if ent is None:
@@ -332,7 +375,7 @@ class SlamAgent:
         if s is not None:
             T = self._apply_scale_correction(float(s), T)
         if decision.is_keyframe and self.cfg.mapping.scale_anchor:
-            with self._lock:
+            with self._map_lock():
                 s = self.mapper.take_scale_anchor()
             if s is not None:
                 T = self._apply_scale_correction(s, T)
@@ -344,7 +387,7 @@ class SlamAgent:
         points and the prior's state (``motion_prior.scale_init``). Returns ``T_last`` scaled."""
         import math
 
-        with self._lock:
+        with self._map_lock():
             with torch.no_grad():
                 g = self.mapper.gmap
                 g.means.mul_(s)

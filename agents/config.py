@@ -345,6 +345,15 @@ class MappingConfig:
     threaded: bool = False
     """Run mapping in a background thread (non-deterministic); default synchronous (ours)."""
 
+    threaded_preempt: bool = False
+    """With ``threaded``: real-time mapping (ours). A keyframe insertion (or any other use of
+    the map lock by the tracking thread) ends the running keyframe schedule after its current
+    step instead of waiting for its ``iterations_per_keyframe`` steps, and the mapping thread
+    always works on the newest keyframe (older queued schedules are dropped). Mapping then
+    gets as many steps per keyframe as the time between keyframes allows, as in real-time
+    3DGS SLAM systems; tracking never waits more than one step. metrics.json
+    ``mapping_schedules`` counts schedules run, cut and dropped."""
+
     final_iterations: int = 0
     """Extra mapping steps over all keyframes at the end of a run (ours; 0 = none)."""
 

@@ -409,10 +409,13 @@ class Mapper:
         gv = (m00 * q - m01 * p) / det
         return torch.sqrt(gu * gu + gv * gv) * 0.5 * intr.width
 
-    def optimize(self, iterations: int, keyframes: list[Keyframe] | None = None, step_hook=None) -> float:
+    def optimize(self, iterations: int, keyframes: list[Keyframe] | None = None, step_hook=None,
+                 should_stop=None) -> float:
         """Run ``iterations`` mapping steps over the window (or the given keyframes); returns the mean loss.
 
-        ``step_hook()`` is called after every step (the threaded agent publishes a map snapshot)."""
+        ``step_hook()`` is called after every step (the threaded agent publishes a map snapshot);
+        ``should_stop()``, when given, after every step too: True ends the schedule there (the
+        steps done so far, local BA included, are kept; ``mapping.threaded_preempt``)."""
         from cgsim.splat.densify import densify_and_prune, prune
 
         if len(self.gmap) == 0 or iterations <= 0:
@@ -481,6 +484,8 @@ class Mapper:
                     self.stats.pruned += res.n_pruned
             if step_hook is not None:
                 step_hook()
+            if should_stop is not None and should_stop():
+                break
         # fold the BA updates into the keyframe poses: T_cam_world' = exp(delta) T_cam_world
         for kf in win:
             pp = pose_params.get(id(kf))

@@ -233,6 +233,10 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
                               if agent.scale_corrections else 1.0},
         "tracking_method": cfg.tracking.method,
         "tracking_template": cfg.tracking.gn_template,
+        # mapping.threaded: keyframe schedules started / completed / dropped unstarted
+        # (threaded_preempt) and mapping steps run in the thread; None when synchronous
+        "mapping_schedules": dict(agent.preempt_stats, preempt=bool(cfg.mapping.threaded_preempt))
+        if cfg.mapping.threaded else None,
         "mapping_steps": agent.mapper.stats.steps,
         "dataset": str(dataset_dir),
     })

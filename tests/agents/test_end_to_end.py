@@ -150,3 +150,27 @@ def test_keyframe_template_tracking_and_scale_anchor_run_end_to_end(dataset, tmp
     np.testing.assert_allclose(agent._kf_template.T_world_kf[:3, 3], 1.1 * kt.T_world_kf[:3, 3])
     np.testing.assert_allclose(agent._kf_template.depth, 1.1 * kt.depth, rtol=1e-6)
     np.testing.assert_array_equal(agent._kf_template.mask, kt.mask)
+
+
+@pytest.mark.parametrize("preempt", [False, True])
+def test_threaded_mapping_runs_every_keyframe_and_accounts_for_its_schedules(dataset, tmp_path, preempt):
+    """mapping.threaded (and threaded_preempt, real time): the run tracks the synthetic path as the
+    synchronous one does, and metrics.json accounts for every keyframe's schedule: started ones
+    plus dropped ones equal the keyframes, completed <= started, and without preemption every
+    schedule runs its full iterations_per_keyframe steps."""
+    n_it = 8
+    cfg = SlamConfig().replace(mapping={"iterations_per_keyframe": n_it, "threaded": True,
+                                        "threaded_preempt": preempt})
+    m = run_slam(dataset, tmp_path / "run", cfg, depth_model="oracle", motion_prior="imu", progress=False,
+                 record=False)
+    assert m["ate_rmse_m"] < 0.05, m["ate_rmse_m"]
+    ms = json.loads((tmp_path / "run" / "metrics.json").read_text())["mapping_schedules"]
+    assert ms["preempt"] is preempt
+    n_thread = m["keyframes"]  # every keyframe, the first included, is queued for the thread
+    assert ms["schedules"] + ms["dropped"] == n_thread, ms
+    assert ms["completed"] <= ms["schedules"] and ms["steps"] <= n_it * ms["schedules"]
+    if not preempt:
+        assert ms["dropped"] == 0 and ms["completed"] == n_thread and ms["steps"] == n_it * n_thread, ms
+    else:
+        # finish() waits for the last schedule, which nothing preempts
+        assert ms["completed"] >= 1 and ms["steps"] >= n_it, ms

@@ -205,3 +205,24 @@ def test_scale_anchor_measures_the_maps_scale_against_the_depth_model_and_asks_t
     half._scale_log = [np.log(1.1)]
     assert half.take_scale_anchor() == pytest.approx(1.1 ** -0.5, rel=1e-9)
     assert Mapper(MappingConfig(), INTR, seed=0).take_scale_anchor() is None   # off by default
+
+
+def test_should_stop_ends_a_schedule_after_the_step_in_progress_and_keeps_its_ba():
+    """mapping.threaded_preempt's hook: optimize stops right after the step at which should_stop
+    turns true, counts only the steps run, and still folds the window's BA updates into the poses."""
+    torch.set_flush_denormal(True)
+    g = textured_room()
+    T1 = se3_exp(np.array([0.1, 0, 0.05, 0, -0.15, 0]))
+    kfs = _views(g, [np.eye(4), T1])
+    kfs[1].T_world_cam = se3_exp(np.array([0.01, -0.01, 0.0, 0.0, 0.01, 0.0])) @ T1  # a pose BA must move
+    m = Mapper(MappingConfig(iterations_per_keyframe=0, window_size=3), INTR, seed=0)
+    for kf in kfs:
+        m.add_keyframe(kf, optimize=False)
+    calls = []
+    T_before = [kf.T_world_cam.copy() for kf in m.keyframes]
+    m.optimize(10, should_stop=lambda: (calls.append(1), len(calls) >= 3)[1])
+    assert m.stats.steps == 3 and len(calls) == 3
+    np.testing.assert_array_equal(m.keyframes[0].T_world_cam, T_before[0])  # the gauge stays
+    assert not np.array_equal(m.keyframes[1].T_world_cam, T_before[1])  # local BA moved the free one
+    m.optimize(4, should_stop=lambda: False)
+    assert m.stats.steps == 7
