@@ -11,6 +11,7 @@ recording.rrd (rerun 0.41: images, camera poses, trajectory, map points).
 from __future__ import annotations
 
 import json
+import math
 import resource
 import sys
 import time
@@ -145,19 +146,40 @@ class _Recorder:
         rec.flush()
 
 
+def _stream_stats(latency: list[float], t: np.ndarray, rate: float) -> dict:
+    """How a paced run kept up: latency median / p90 / max [s], frames whose pose came after the
+    next frame was due (all, and after the stream's first second: start-up, numba cache loads),
+    and the largest such lag."""
+    lat = np.asarray(latency, dtype=np.float64)
+    period = np.diff(t) / rate                       # until the next frame is due
+    lag = lat[:-1] - period
+    after = (t[:-1] - t[0]) >= 1.0
+    return {"rate": float(rate), "latency_median_s": float(np.median(lat)),
+            "latency_p90_s": float(np.percentile(lat, 90)), "latency_max_s": float(lat.max()),
+            "frames_late": int((lag > 0).sum()), "frames_late_after_1s": int(((lag > 0) & after).sum()),
+            "max_lag_s": float(max(lag.max(), 0.0)) if len(lag) else 0.0}
+
+
 def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | None = None,
              depth_model: str | None = "simulated", motion_prior: str | None = "imu", progress: bool = True,
-             max_frames: int | None = None, record: bool = True) -> dict:
+             max_frames: int | None = None, record: bool = True, stream_rate: float | None = None) -> dict:
     """Run :class:`SlamAgent` over ``dataset_dir`` and write the outputs (module docstring) to ``out_dir``.
 
     depth_model / motion_prior override the config (None keeps the config's); the resolved
     config is saved. Returns the metrics dict (also metrics.json): ate_rmse_m (SE(3)),
     ate_rmse_sim3_m, ate_rmse_origin_m, psnr_db, ssim, frames, keyframes, fps, peak_rss_mib,
     plus which models produced the result.
+
+    stream_rate: feed the frames no faster than their timestamps allow, sped up by this factor
+    (1.0 = a live camera; None = as fast as the agent goes, the default). A live stream gives
+    ``mapping.threaded`` the idle time between frames; metrics.json then says whether the agent
+    kept up (``stream``: frames it finished after the next one was due, the largest lag).
     """
     from cgsim.datasets import load_sequence, write_tum_trajectory
     from cgsim.models.depth import depth_model_from_config
 
+    if stream_rate is not None and not (math.isfinite(stream_rate) and stream_rate > 0):
+        raise ValueError(f"stream_rate: must be a positive number (1.0 = real time), got {stream_rate!r}")
     cfg = config or SlamConfig()
     if depth_model is not None:
         cfg = cfg.replace(depth={"model": depth_model})
@@ -179,10 +201,19 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         bar = tqdm(total=n, desc="slam", unit="frame")
     t0, c0 = time.perf_counter(), time.process_time()
     rec_s = 0.0
+    t_first = None
+    latency: list[float] = []  # stream_rate: frame i's pose out minus frame i's due time
     for i in range(n):
         frame = seq.frame(i)
+        if stream_rate is not None:
+            t_first = frame.t if t_first is None else t_first
+            wait = t0 + (frame.t - t_first) / stream_rate - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
         gt = seq.ground_truth(i) if model.uses_ground_truth else None
         T = agent.process(frame, gt)
+        if stream_rate is not None:
+            latency.append(time.perf_counter() - (t0 + (frame.t - t_first) / stream_rate))
         r0 = time.perf_counter()
         rec.frame(i, frame.t, T, frame.rgb, agent.records[-1].is_keyframe)
         rec_s += time.perf_counter() - r0
@@ -215,6 +246,11 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "keyframes": len(agent.keyframes),
         "gaussians": len(agent.gmap),
         "fps": n / elapsed if elapsed > 0 else float("nan"),
+        # stream_rate runs: the pacing and whether the agent kept up with it (None: unpaced)
+        # latency: a frame's pose out minus its due time (a frame that came while the agent was
+        # busy waits for it); late: the pose came after the next frame was due
+        "stream": _stream_stats(latency, np.asarray(seq.timestamps[:n], dtype=np.float64), stream_rate)
+        if stream_rate is not None else None,
         "seconds": elapsed,
         "cpu_seconds": cpu,
         "fps_cpu": n / cpu if cpu > 0 else float("nan"),

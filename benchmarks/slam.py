@@ -48,7 +48,7 @@ from agents.runner import run_slam
 cfg = SlamConfig.from_dict(json.loads({cfg!r}))
 c0 = time.process_time()
 m = run_slam({ds!r}, {out!r}, cfg, depth_model={depth!r}, motion_prior={prior!r}, progress=False,
-             record={record!r}, max_frames={max_frames!r})
+             record={record!r}, max_frames={max_frames!r}, stream_rate={stream_rate!r})
 m["process_cpu_s"] = time.process_time() - c0
 print("@@METRICS@@" + json.dumps(m, default=float))
 """
@@ -82,9 +82,9 @@ def load_overrides(config: str | None, depth_seed: int | None) -> dict:
 
 
 def run_case(ds: Path, out: Path, prior: str, depth: str, cfg: dict, record: bool,
-             max_frames: int | None) -> dict:
+             max_frames: int | None, stream_rate: float | None = None) -> dict:
     code = _RUN.format(root=str(ROOT), cfg=json.dumps(cfg), ds=str(ds), out=str(out), depth=depth,
-                       prior=prior, record=record, max_frames=max_frames)
+                       prior=prior, record=record, max_frames=max_frames, stream_rate=stream_rate)
     env = {**os.environ, "NUMBA_NUM_THREADS": os.environ.get("NUMBA_NUM_THREADS", "1")}
     p = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True)
     for line in p.stdout.splitlines():
@@ -134,6 +134,8 @@ def main(argv=None) -> int:
                     help="seed of the simulated depth model's errors (depth.seed; default: the config's, 0)")
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--record", action="store_true", help="also write recording.rrd")
+    ap.add_argument("--stream-rate", type=float, default=None,
+                    help="feed frames at R x their recorded rate (1 = live 10 Hz; default: as fast as possible)")
     ap.add_argument("--json", default=None, help="write all rows (full metrics) here")
     args = ap.parse_args(argv)
 
@@ -148,7 +150,7 @@ def main(argv=None) -> int:
             for depth in args.depths.split(","):
                 t0, load0 = time.time(), _load()
                 tag = f"{case}_{prior}_{depth}" + (f"_seed{args.depth_seed}" if args.depth_seed is not None else "")
-                m = run_case(ds, out_root / tag, prior, depth, cfg, args.record, args.max_frames)
+                m = run_case(ds, out_root / tag, prior, depth, cfg, args.record, args.max_frames, args.stream_rate)
                 seed = (cfg.get("depth") or {}).get("seed", 0) if depth == "simulated" else None
                 row = dict(case=case, prior=prior, depth=depth, depth_seed=seed,
                            load_before=load0, load_after=_load(),
@@ -156,7 +158,9 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(f"{case:12s} {prior:17s} {depth:9s} ATE {100 * m['ate_rmse_m']:6.2f} cm  "
                       f"sim3 {100 * m['ate_rmse_sim3_m']:6.2f} cm  PSNR {m['psnr_db']:5.1f}  "
-                      f"fps {m['fps']:5.2f}  fps_cpu {m['fps_cpu']:5.2f}  load {load0:.1f}", flush=True)
+                      f"fps {m['fps']:5.2f}  fps_cpu {m['fps_cpu']:5.2f}  load {load0:.1f}"
+                      + (f"  late {m['stream']['frames_late']} (max {m['stream']['max_lag_s']:.2f} s)"
+                         if m.get("stream") else ""), flush=True)
     print()
     print(fmt_table(rows))
     if args.json:

@@ -13,6 +13,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="metric depth model: simulated (default), oracle, depth-pro, depth-anything-v2")
     p.add_argument("--motion-prior", default="imu", choices=["imu", "constant-velocity"])
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--stream-rate", type=float, default=None, metavar="R",
+                   help="feed frames no faster than their timestamps, R times real time (1 = a live "
+                        "camera; default: as fast as the agent goes); metrics.json says if it kept up")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -22,6 +25,8 @@ def run(args: argparse.Namespace) -> int:
 
     from cgsim.cli.main import CliError
 
+    if args.stream_rate is not None and not args.stream_rate > 0:
+        raise CliError(f"--stream-rate: must be a positive number (1 = real time), got {args.stream_rate}")
     if not Path(args.dataset).is_dir():
         raise CliError(f"--dataset: not a folder: {args.dataset}")
     from agents.config import SlamConfig
@@ -29,7 +34,8 @@ def run(args: argparse.Namespace) -> int:
 
     config = SlamConfig.from_yaml(args.config) if args.config else SlamConfig()
     metrics = run_slam(args.dataset, args.out, config, depth_model=args.depth_model,
-                       motion_prior=args.motion_prior, progress=not args.quiet, max_frames=args.max_frames)
+                       motion_prior=args.motion_prior, progress=not args.quiet, max_frames=args.max_frames,
+                       stream_rate=args.stream_rate)
     keys = ["frames", "keyframes", "ate_rmse_m", "ate_rmse_sim3_m", "psnr_db", "ssim", "fps", "peak_rss_mib"]
     print(json.dumps({k: metrics.get(k) for k in keys}, indent=2))
     print(f"outputs in {args.out}")

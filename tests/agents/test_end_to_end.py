@@ -174,3 +174,24 @@ def test_threaded_mapping_runs_every_keyframe_and_accounts_for_its_schedules(dat
     else:
         # finish() waits for the last schedule, which nothing preempts
         assert ms["completed"] >= 1 and ms["steps"] >= n_it, ms
+
+
+def test_stream_rate_paces_the_frames_and_reports_whether_the_agent_kept_up(dataset, tmp_path):
+    """run_slam(stream_rate=R) feeds frame i no earlier than (t_i - t_0) / R after the start, so
+    the run lasts at least the stream's span; metrics.json carries the pacing and the lag count.
+    A synchronous run's trajectory does not depend on the pacing."""
+    cfg = SlamConfig().replace(mapping={"iterations_per_keyframe": 4})
+    paced = run_slam(dataset, tmp_path / "paced", cfg, depth_model="oracle", motion_prior="imu", progress=False,
+                     record=False, stream_rate=0.5)  # 8 frames 0.1 s apart at half speed: >= 1.4 s
+    assert paced["seconds"] >= 0.7 / 0.5 - 1e-3
+    st = json.loads((tmp_path / "paced" / "metrics.json").read_text())["stream"]
+    assert st["rate"] == 0.5 and 0 <= st["frames_late_after_1s"] <= st["frames_late"] <= 7
+    assert 0.0 < st["latency_median_s"] <= st["latency_p90_s"] <= st["latency_max_s"] and st["max_lag_s"] >= 0.0
+    free = run_slam(dataset, tmp_path / "free", cfg, depth_model="oracle", motion_prior="imu", progress=False,
+                    record=False)
+    assert free["stream"] is None
+    assert (tmp_path / "paced" / "trajectory.txt").read_text() == (tmp_path / "free" / "trajectory.txt").read_text()
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="stream_rate"):
+            run_slam(dataset, tmp_path / "bad", cfg, progress=False, record=False, stream_rate=bad)
+    assert not (tmp_path / "bad").exists()  # refused before anything is written

@@ -339,7 +339,7 @@ def test_gn_template_choices_are_validated():
         SlamConfig.from_dict({"mapping": {"scale_anchor_min_keyframes": 0}})
 
 
-def test_the_keyframe_tracking_preset_loads():
+def test_the_keyframe_tracking_and_realtime_presets_load():
     from pathlib import Path
 
     from agents.config import load_config
@@ -348,6 +348,10 @@ def test_the_keyframe_tracking_preset_loads():
     assert cfg.tracking.gn_template == "keyframe" and cfg.tracking.gn_keyframe_depth == "estimate"
     assert cfg.mapping.scale_anchor and cfg.mapping.scale_anchor_statistic == "median"
     assert cfg.mapping.align_gain == 1.0 and cfg.mapping.planar_depth
+    # realtime.yaml is the same agent with preemptible threaded mapping, nothing else
+    rt = load_config(Path(__file__).resolve().parents[2] / "agents" / "configs" / "realtime.yaml")
+    assert rt.mapping.threaded and rt.mapping.threaded_preempt and not cfg.mapping.threaded
+    assert rt.replace(mapping={"threaded": False, "threaded_preempt": False}) == cfg
 
 
 def test_keyframe_template_exposure_gain_compares_the_same_surface_points(scene):

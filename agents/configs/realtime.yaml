@@ -1,0 +1,20 @@
+# Real-time agent: the session-8 frame-to-keyframe tracker and depth-model scale anchor
+# (keyframe_tracking.yaml), with mapping in its own thread that a new keyframe preempts
+# (docs/slam.md "Session 9").
+#   cgsim slam --dataset DIR --out OUT --config agents/configs/realtime.yaml [--stream-rate 1]
+# The tracker aligns to the last keyframe's image, so it does not wait for the map: on the
+# 2-core machine the whole agent runs at 10-22 frames/s on the hall and office cases (the
+# synchronous default: 4-9), and mapping takes as many steps per keyframe as the keyframe rate
+# leaves (2-3 on hall fast/square, 10 when synchronous) with about the same ATE.
+# Not the default: a threaded run is not reproducible to the bit (it depends on timing).
+tracking:
+  gn_template: keyframe          # align to the last keyframe's image, not to the map rendered at the prior
+  gn_keyframe_depth: estimate    # with the keyframe's own (scale-aligned) depth estimate
+  min_keyframe_template_overlap: 0.7
+mapping:
+  planar_depth: true             # the alignment reads the map's unbiased planar depth
+  align_gain: 1.0                # new keyframes take the map's scale ...
+  scale_anchor: true             # ... and the map's scale is held to the depth model's median over all keyframes
+  scale_anchor_statistic: median
+  threaded: true                 # mapping in a background thread ...
+  threaded_preempt: true         # ... whose keyframe schedule a new keyframe cuts short
