@@ -49,6 +49,11 @@ class MotionPrior(Protocol):
         """Feed the tracked pose of the frame just processed at time ``t``."""
         ...
 
+    def rescale(self, s: float, T_world_cam: np.ndarray) -> None:
+        """The world was scaled by ``s`` about its origin (a scale correction); ``T_world_cam`` is
+        the last fed pose after the scaling."""
+        ...
+
 
 def _relative_scaled(T_prev: np.ndarray, T_last: np.ndarray, ratio: float) -> np.ndarray:
     """Body-frame motion from T_prev to T_last, scaled on the manifold by ``ratio``."""
@@ -74,6 +79,18 @@ class ConstantVelocityPrior:
 
     def update(self, T_world_cam: np.ndarray, t: float) -> None:
         self._hist = (self._hist + [(float(t), np.asarray(T_world_cam, dtype=np.float64).copy())])[-2:]
+
+    def rescale(self, s: float, T_world_cam: np.ndarray) -> None:
+        """The world was scaled by ``s`` (``mapping.scale_anchor``): so are the two stored poses,
+        and the predicted step with them."""
+        hist = []
+        for t, T in self._hist:
+            T = T.copy()
+            T[:3, 3] *= s
+            hist.append((t, T))
+        if hist:
+            hist[-1] = (hist[-1][0], np.asarray(T_world_cam, dtype=np.float64).copy())
+        self._hist = hist
 
 
 class ImuPrior:

@@ -134,6 +134,10 @@ def test_keyframe_template_tracking_and_scale_anchor_run_end_to_end(dataset, tmp
     assert saved["tracking_template"] == "keyframe"
     sc = saved["scale_corrections"]                   # the anchor fired and metrics.json says so
     assert sc["count"] >= 1 and 0.8 < sc["product"] < 1.25 and sc["product"] != 1.0, sc
+    # the same with the constant-velocity prior (it had no rescale: the first correction stopped the run)
+    m_cv = run_slam(dataset, tmp_path / "run_cv", cfg, depth_model="oracle", motion_prior="constant-velocity",
+                    progress=False, record=False)
+    assert m_cv["scale_corrections"]["count"] >= 1 and m_cv["ate_rmse_m"] < 0.05, m_cv["ate_rmse_m"]
     seq = load_sequence(dataset)
     cfg = cfg.replace(depth={"model": "oracle"})
     agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, depth_model_from_config(cfg.depth), motion_prior="imu")

@@ -110,6 +110,26 @@ def test_constant_velocity_extrapolates_exactly():
                                atol=1e-12)
 
 
+def test_constant_velocity_rescale_scales_its_prediction_with_the_world():
+    """A world rescale by s (mapping.scale_anchor) leaves the constant-velocity prior predicting
+    the scaled pose: the same rotation, s times the translation (the prior once had no rescale
+    and a run with the anchor and this prior stopped at the first correction)."""
+    cv = ConstantVelocityPrior()
+    step = se3_exp(np.array([0.01, 0.0, 0.02, 0.0, 0.01, 0.0]))
+    T = se3_exp(np.array([0.3, -0.1, 0.5, 0.1, 0.2, 0.0]))
+    for i in range(2):
+        cv.update(T, i * 0.1)
+        T = T @ step
+    f = Frame(2, 0.2, np.zeros((1, 1, 3), np.uint8), ImuSamples.empty())
+    before = cv.predict(f)
+    last = cv._hist[-1][1].copy()
+    last[:3, 3] *= 1.25
+    cv.rescale(1.25, last)
+    after = cv.predict(f)
+    np.testing.assert_allclose(after[:3, :3], before[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(after[:3, 3], 1.25 * before[:3, 3], atol=1e-12)
+
+
 @pytest.mark.parametrize("map_scale", [0.9, 1.0])
 def test_scale_init_recovers_the_map_scale_from_exact_poses(map_scale):
     """Poses fed in a map that is ``map_scale`` times the metric world: the visual-inertial
