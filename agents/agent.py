@@ -233,7 +233,10 @@ class SlamAgent:
         st = self.preempt_stats
 
         def loop():
-            remaining = 0  # steps left of the current keyframe's schedule (preempt: resumed after a claim)
+            # steps left of the current keyframe's schedule. After a claim cut it (preempt) they run
+            # as a new optimize() call: its coarse-to-fine split, newest-keyframe alternation and
+            # BA pose optimiser start afresh, so a cut schedule is not the same as an uncut one
+            remaining = 0
             while True:
                 while preempt and self._claim_event.is_set():
                     time.sleep(0.0005)  # the tracking thread goes first (a keyframe insertion, a render)
@@ -250,6 +253,9 @@ class SlamAgent:
                     elif remaining <= 0:
                         self._worker = None
                         return
+                    if self.mapper.stats.steps >= self.cfg.mapping.max_steps:
+                        remaining = 0  # the step budget is spent: nothing to run (nor to count)
+                        continue
                     # the keyframe's schedule in one call (coarse-to-fine, one BA pose optimiser), as
                     # in the synchronous mode; tracking renders the published snapshot meanwhile
                     with self.timer("mapping_thread"):
@@ -258,8 +264,8 @@ class SlamAgent:
                                              should_stop=self._claim_event.is_set if preempt else None)
                         done = self.mapper.stats.steps - steps0
                     st["steps"] += done
-                    remaining = remaining - done if done > 0 else 0  # 0 steps: the step budget is spent
-                    if remaining == 0:
+                    remaining = remaining - done if done > 0 else 0  # 0 steps: an empty map
+                    if remaining == 0 and done > 0:
                         st["completed"] += 1
 
         self._worker = threading.Thread(target=loop, name="cgsim-mapper", daemon=True)

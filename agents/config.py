@@ -348,11 +348,12 @@ class MappingConfig:
     threaded_preempt: bool = False
     """With ``threaded``: real-time mapping (ours). A keyframe insertion (or any other use of
     the map lock by the tracking thread) ends the running keyframe schedule after its current
-    step instead of waiting for its ``iterations_per_keyframe`` steps, and the mapping thread
-    always works on the newest keyframe (older queued schedules are dropped). Mapping then
-    gets as many steps per keyframe as the time between keyframes allows, as in real-time
-    3DGS SLAM systems; tracking never waits more than one step. metrics.json
-    ``mapping_schedules`` counts schedules run, cut and dropped."""
+    step instead of waiting for its ``iterations_per_keyframe`` steps (the rest run afterwards
+    as a fresh schedule if no newer keyframe came), and the mapping thread always works on the
+    newest keyframe (older queued schedules are dropped). Mapping then gets as many steps per
+    keyframe as the time between keyframes allows, as in real-time 3DGS SLAM systems; the
+    tracking thread waits about one mapping step for the lock. metrics.json
+    ``mapping_schedules`` counts schedules started, completed and dropped, and the steps."""
 
     final_iterations: int = 0
     """Extra mapping steps over all keyframes at the end of a run (ours; 0 = none)."""
@@ -749,6 +750,9 @@ def _validate(obj: Any, prefix: str) -> None:
     if isinstance(obj, MappingConfig):
         if obj.window_size < 1:
             raise ConfigError(f"{prefix}window_size: must be >= 1, got {obj.window_size}")
+        if obj.threaded_preempt and not obj.threaded:
+            raise ConfigError(f"{prefix}threaded_preempt: needs {prefix}threaded: true (it preempts the "
+                              "mapping thread)")
         if obj.coarse_factor < 1:
             raise ConfigError(f"{prefix}coarse_factor: must be >= 1, got {obj.coarse_factor}")
         for name in ("lambda_color", "lambda_ssim", "lambda_depth", "lambda_depth_metric", "lambda_gravity"):

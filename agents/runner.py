@@ -148,12 +148,15 @@ class _Recorder:
 
 def _stream_stats(latency: list[float], t: np.ndarray, rate: float) -> dict:
     """How a paced run kept up: latency median / p90 / max [s], frames whose pose came after the
-    next frame was due (all, and after the stream's first second: start-up, numba cache loads),
+    next frame was due (all, and after the run's first wall second: start-up, numba cache loads),
     and the largest such lag."""
     lat = np.asarray(latency, dtype=np.float64)
+    if lat.size == 0:
+        return {"rate": float(rate), "latency_median_s": float("nan"), "latency_p90_s": float("nan"),
+                "latency_max_s": float("nan"), "frames_late": 0, "frames_late_after_1s": 0, "max_lag_s": 0.0}
     period = np.diff(t) / rate                       # until the next frame is due
     lag = lat[:-1] - period
-    after = (t[:-1] - t[0]) >= 1.0
+    after = (t[:-1] - t[0]) / rate >= 1.0            # one second of wall time into the run
     return {"rate": float(rate), "latency_median_s": float(np.median(lat)),
             "latency_p90_s": float(np.percentile(lat, 90)), "latency_max_s": float(lat.max()),
             "frames_late": int((lag > 0).sum()), "frames_late_after_1s": int(((lag > 0) & after).sum()),

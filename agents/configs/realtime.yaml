@@ -3,8 +3,8 @@
 # (docs/slam.md "Session 9").
 #   cgsim slam --dataset DIR --out OUT --config agents/configs/realtime.yaml [--stream-rate 1]
 # The tracker aligns to the last keyframe's image, so it does not wait for the map: on the
-# 2-core machine the whole agent runs at 10-22 frames/s on the hall and office cases (the
-# synchronous default: 4-9), and mapping takes as many steps per keyframe as the keyframe rate
+# 2-core machine the whole agent runs at 9.9-22 frames/s on the hall and office cases (the
+# synchronous default: 3.3-4.8 per CPU second on hall fast and square), and mapping takes as many steps per keyframe as the keyframe rate
 # leaves (2-3 on hall fast/square, 10 when synchronous) with about the same ATE.
 # Not the default: a threaded run is not reproducible to the bit (it depends on timing).
 tracking:

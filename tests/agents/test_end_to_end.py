@@ -199,3 +199,70 @@ def test_stream_rate_paces_the_frames_and_reports_whether_the_agent_kept_up(data
         with pytest.raises(ValueError, match="stream_rate"):
             run_slam(dataset, tmp_path / "bad", cfg, progress=False, record=False, stream_rate=bad)
     assert not (tmp_path / "bad").exists()  # refused before anything is written
+    empty = run_slam(dataset, tmp_path / "empty", cfg, depth_model="oracle", progress=False, record=False,
+                     max_frames=0, stream_rate=1.0)  # nothing to pace: the stats say so, no crash
+    assert empty["stream"]["frames_late"] == 0 and np.isnan(empty["stream"]["latency_median_s"])
+
+
+class _StubMapper:
+    """Stands in for Mapper in the preemption test: each step sleeps, so a claim lands mid-schedule."""
+
+    def __init__(self, step_s=0.01):
+        from types import SimpleNamespace
+        self.stats = SimpleNamespace(steps=0)
+        self.step_s = step_s
+        self.calls = []  # steps requested per optimize() call
+
+    def optimize(self, iterations, step_hook=None, should_stop=None):
+        import time
+        self.calls.append(iterations)
+        for _ in range(iterations):
+            time.sleep(self.step_s)
+            self.stats.steps += 1
+            if should_stop is not None and should_stop():
+                break
+        return 0.0
+
+
+def test_preemption_cuts_resumes_and_drops_schedules():
+    """The mapping thread's loop with mapping.threaded_preempt, on a stub mapper whose steps take
+    10 ms: a claim of the map lock cuts the running schedule after its step; with no newer
+    keyframe the rest of it runs afterwards (the steps add up, the schedule completes); when two
+    keyframes were queued meanwhile the older one is dropped and only the newest is mapped.
+    Without preemption the same claim waits for the whole schedule."""
+    import time
+
+    from agents.agent import SlamAgent
+    from cgsim.types import CameraIntrinsics
+
+    intr = CameraIntrinsics.from_fov(64, 48, 60.0)
+    n = 20
+    for preempt in (True, False):
+        cfg = SlamConfig().replace(mapping={"threaded": True, "threaded_preempt": preempt,
+                                            "iterations_per_keyframe": n})
+        agent = SlamAgent(cfg, intr, np.eye(4), None, motion_prior="constant-velocity")
+        agent.mapper = _StubMapper()
+        agent._queue.append("kf0")
+        agent._start_worker()
+        time.sleep(0.05)                         # ~5 steps into kf0's schedule
+        t0 = time.perf_counter()
+        with agent._map_lock():                  # what a keyframe insertion does
+            waited = time.perf_counter() - t0
+        time.sleep(0.03)
+        with agent._map_lock():                  # two keyframes arrive while the thread waits
+            agent._queue += ["kf1", "kf2"]
+            time.sleep(0.03)
+        agent._start_worker()                    # as _insert_keyframe does (a no-op if it still runs)
+        agent.finish()
+        st = agent.preempt_stats
+        if preempt:
+            assert waited < 0.05, waited        # one step, not the 20-step schedule
+            # kf0: cut at the first claim, resumed, cut again; kf1 dropped; kf2 mapped in full
+            assert st["dropped"] == 1 and st["schedules"] == 2, st
+            assert st["completed"] == 1 and agent.mapper.calls[-1] == n, (st, agent.mapper.calls)
+            assert len(agent.mapper.calls) >= 3 and agent.mapper.stats.steps < 2 * n
+        else:
+            assert waited > 0.08, waited         # the rest of kf0's schedule (~15 steps)
+            assert st["dropped"] == 0 and st["schedules"] == 3 and st["completed"] == 3, st
+            assert agent.mapper.stats.steps == 3 * n and agent.mapper.calls == [n, n, n]
+        assert not agent._claim_event.is_set() and agent._claims == 0 and agent._worker is None

@@ -337,6 +337,8 @@ def test_gn_template_choices_are_validated():
         SlamConfig.from_dict({"mapping": {"scale_anchor_gain": 0.0}})
     with pytest.raises(ConfigError, match="mapping.scale_anchor_min_keyframes"):
         SlamConfig.from_dict({"mapping": {"scale_anchor_min_keyframes": 0}})
+    with pytest.raises(ConfigError, match="mapping.threaded_preempt: needs mapping.threaded"):
+        SlamConfig.from_dict({"mapping": {"threaded_preempt": True}})
 
 
 def test_the_keyframe_tracking_and_realtime_presets_load():
