@@ -257,7 +257,8 @@ class SlamAgent:
                         remaining = 0  # the step budget is spent: nothing to run (nor to count)
                         continue
                     # the keyframe's schedule in one call (coarse-to-fine, one BA pose optimiser), as
-                    # in the synchronous mode; tracking renders the published snapshot meanwhile
+                    # in the synchronous mode, unless a claim cuts it (preempt); tracking renders
+                    # the published snapshot meanwhile
                     with self.timer("mapping_thread"):
                         steps0 = self.mapper.stats.steps
                         self.mapper.optimize(remaining, step_hook=self._publish,
