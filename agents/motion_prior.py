@@ -82,14 +82,12 @@ class ConstantVelocityPrior:
 
     def rescale(self, s: float, T_world_cam: np.ndarray) -> None:
         """The world was scaled by ``s`` (``mapping.scale_anchor``): so are the two stored poses,
-        and the predicted step with them."""
+        and the predicted step with them (the last of them is ``T_world_cam``)."""
         hist = []
         for t, T in self._hist:
             T = T.copy()
             T[:3, 3] *= s
             hist.append((t, T))
-        if hist:
-            hist[-1] = (hist[-1][0], np.asarray(T_world_cam, dtype=np.float64).copy())
         self._hist = hist
 
 

@@ -210,13 +210,14 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         frame = seq.frame(i)
         if stream_rate is not None:
             t_first = frame.t if t_first is None else t_first
-            wait = t0 + (frame.t - t_first) / stream_rate - time.perf_counter()
+            due = t0 + (frame.t - t_first) / stream_rate  # when a live camera would deliver it
+            wait = due - time.perf_counter()
             if wait > 0:
                 time.sleep(wait)
         gt = seq.ground_truth(i) if model.uses_ground_truth else None
         T = agent.process(frame, gt)
         if stream_rate is not None:
-            latency.append(time.perf_counter() - (t0 + (frame.t - t_first) / stream_rate))
+            latency.append(time.perf_counter() - due)
         r0 = time.perf_counter()
         rec.frame(i, frame.t, T, frame.rgb, agent.records[-1].is_keyframe)
         rec_s += time.perf_counter() - r0
