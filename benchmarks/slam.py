@@ -100,8 +100,16 @@ def _load() -> float:
         return float("nan")
 
 
+def _imu_scale(m: dict) -> str:
+    """metrics.json ``imu_scale`` as 'scale +- std' (what the IMU says the Sim(3) scale should be)."""
+    r = m.get("imu_scale")
+    if not r or "scale" not in r:
+        return "-"
+    return f"{r['scale']:.3f} +- {r['std']:.3f}"
+
+
 def fmt_table(rows: list[dict]) -> str:
-    head = ("| case | prior | depth | ATE SE3 cm | ATE Sim3 cm | scale | PSNR dB | KF | Gaussians | "
+    head = ("| case | prior | depth | ATE SE3 cm | ATE Sim3 cm | scale | IMU scale | PSNR dB | KF | Gaussians | "
             "fps | fps (CPU) | track fps (CPU) | map ms/KF (CPU) | RSS MiB | target |")
     lines = [head, "|" + "|".join(["---"] * (head.count("|") - 1)) + "|"]
     for r in rows:
@@ -115,7 +123,8 @@ def fmt_table(rows: list[dict]) -> str:
         verdict = "-" if not ok else ("pass" if all(ok) else "FAIL")
         lines.append(
             f"| {r['case']} | {r['prior']} | {r['depth']} | {100 * m['ate_rmse_m']:.2f} | "
-            f"{100 * m['ate_rmse_sim3_m']:.2f} | {m.get('sim3_scale', float('nan')):.3f} | {m['psnr_db']:.1f} | "
+            f"{100 * m['ate_rmse_sim3_m']:.2f} | {m.get('sim3_scale', float('nan')):.3f} | {_imu_scale(m)} | "
+            f"{m['psnr_db']:.1f} | "
             f"{m['keyframes']} | {m['gaussians']} | {m['fps']:.1f} | {m['fps_cpu']:.1f} | "
             f"{m['tracking_fps_cpu']:.0f} | {m['mapping_cpu_ms_per_keyframe']:.0f} | {m['peak_rss_mib']:.0f} | "
             f"{verdict} |")

@@ -5,6 +5,7 @@
 - :mod:`cgsim.eval.lpips`: ``compute_lpips`` from local weights only, else ``None`` + reason
 - :mod:`cgsim.eval.depth`: ``depth_l1``, ``abs_rel``, ``delta_accuracy``, ``rmse``, ``depth_metrics``
 - :mod:`cgsim.eval.mapping`: ``map_metrics`` (accuracy / completion / completion ratio)
+- :mod:`cgsim.eval.imu_scale`: ``imu_scale_check`` (the trajectory's metric scale as the IMU sees it, no ground truth)
 - :mod:`cgsim.eval.plots`: report figures (PNG)
 
 Metres, seconds and radians in every result; cm / deg only in ``summary()`` strings and plots.
@@ -29,6 +30,7 @@ _EXPORTS = {
     ),
     "mapping": ("MapMetrics", "filter_by_opacity", "map_metrics", "sample_mesh_surface"),
     "lpips": ("LpipsResult", "LpipsWeightsError", "compute_lpips", "lpips_available", "lpips_unavailable_reason"),
+    "imu_scale": ("ImuScaleResult", "imu_scale_check"),
     "plots": ("image_grid", "plot_bandwidth", "plot_errors_over_time", "plot_trajectories_topview"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
