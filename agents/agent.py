@@ -100,6 +100,7 @@ class SlamAgent:
         # map lock; the mapping thread then ends its keyframe schedule at the next step
         self._claim_event = threading.Event()
         self._claims = 0
+        self._claims_lock = threading.Lock()
         # threaded mapping: keyframe schedules started, completed, dropped unstarted (preempt), steps run
         self.preempt_stats = {"schedules": 0, "completed": 0, "dropped": 0, "steps": 0}
         self._worker: threading.Thread | None = None
@@ -112,17 +113,23 @@ class SlamAgent:
         # tracking.vignetting_compensation: keyframe index -> (raw rgb, exposure gain, vignette
         # params it was corrected with), so early keyframes can be re-corrected
         self._kf_raw: dict[int, tuple] = {}
+        # mapping.deferred_insertion: the keyframe insertion running in its helper thread
+        # (thread, [exception]) until the next frame, finish() or an accessor joins it
+        self._insertion: tuple[threading.Thread, list] | None = None
+        self._last_T: np.ndarray | None = None  # the pose process() last returned
 
     # ---------------------------------------------------------------- accessors
 
     @property
     def gmap(self):
         """The agent's Gaussian map (cgsim.splat.GaussianMap)."""
+        self._join_insertion()
         return self.mapper.gmap
 
     @property
     def keyframes(self) -> list[Keyframe]:
         """Keyframes in insertion order: index, t, T_world_cam (BA-refined), rgb, depth."""
+        self._join_insertion()
         return self.mapper.keyframes
 
     @property
@@ -147,9 +154,11 @@ class SlamAgent:
     # ---------------------------------------------------------------- hooks for the collaboration layer
 
     def force_keyframe(self) -> None:
+        self._join_insertion()  # the insertion's set_last_keyframe would clear the flag
         self.keyframer.force_keyframe()
 
     def set_density(self, s: int, k: int) -> None:
+        self._join_insertion()
         self.keyframer.set_density(s, k)
 
     # ---------------------------------------------------------------- processing
@@ -166,15 +175,17 @@ class SlamAgent:
         """The map lock, taken by the tracking thread. With ``mapping.threaded_preempt`` the
         mapping thread sees the claim and stops its running keyframe schedule after the step in
         progress, so a keyframe insertion waits one mapping step, not a whole schedule."""
-        self._claims += 1
-        self._claim_event.set()
+        with self._claims_lock:  # the tracking thread and a deferred insertion both claim
+            self._claims += 1
+            self._claim_event.set()
         try:
             with self._lock:
                 yield
         finally:
-            self._claims -= 1
-            if self._claims == 0:
-                self._claim_event.clear()
+            with self._claims_lock:
+                self._claims -= 1
+                if self._claims == 0:
+                    self._claim_event.clear()
 
     def _insert_keyframe(self, kf: Keyframe) -> None:
         if self.cfg.mapping.threaded:
@@ -190,6 +201,39 @@ class SlamAgent:
         with self.timer("mapping"):
             self.mapper.add_keyframe(kf, optimize=True)
         self._set_last_kf(kf)
+
+    def _submit_insertion(self, kf: Keyframe) -> None:
+        """mapping.deferred_insertion: run :meth:`_insert_keyframe` in a helper thread; the next
+        :meth:`process` (or anything that reads the map) joins it first."""
+        err: list = []
+
+        def job():
+            try:
+                self._insert_keyframe(kf)
+            except BaseException as e:  # re-raised by _join_insertion, on the caller's thread
+                err.append(e)
+
+        th = threading.Thread(target=job, name="cgsim-kf-insert", daemon=True)
+        self._insertion = (th, err)
+        th.start()
+
+    def _join_insertion(self) -> None:
+        """Wait for a deferred keyframe insertion, then apply the scale anchor it asks for (what
+        the synchronous path does right after the insertion). No-op without one."""
+        p = self._insertion
+        if p is None or threading.current_thread() is p[0]:
+            return
+        th, err = p
+        with self.timer("insertion_wait"):
+            th.join()
+        self._insertion = None
+        if err:
+            raise err[0]
+        if self.cfg.mapping.scale_anchor:
+            with self._map_lock():
+                s = self.mapper.take_scale_anchor()
+            if s is not None:
+                self._last_T = self._apply_scale_correction(s, self._last_T)
 
     def _set_last_kf(self, kf: Keyframe) -> None:
         with self.timer("keyframe_render"):
@@ -278,6 +322,7 @@ class SlamAgent:
 
     def finish(self) -> None:
         """Wait for background mapping and run the optional final refinement over all keyframes."""
+        self._join_insertion()
         w = self._worker
         if w is not None:
             w.join()
@@ -298,6 +343,7 @@ class SlamAgent:
 
         ``gt`` is only handed to a depth model that says it uses ground truth.
         """
+        self._join_insertion()  # mapping.deferred_insertion: the last keyframe is in the map now
         with self.timer("prior"):
             T_prior = self.prior.predict(frame)
         g_cam = getattr(self.prior, "measured_gravity_cam", None)
@@ -367,9 +413,14 @@ class SlamAgent:
                             old_kf._cache.clear()
                             kf_raw[old_kf.index] = (raw_o, gain_o, p_now)
                 kf_raw[kf.index] = (raw, gain, p_now)
-            self._insert_keyframe(kf)
-            T = kf.T_world_cam.copy()  # local BA may have refined it
-            self.records.append(FrameRecord(frame.index, float(frame.t), len(self.keyframes) - 1, np.eye(4),
+            deferred = self.cfg.mapping.deferred_insertion
+            ref = len(self.mapper.keyframes)  # its position once inserted (nothing else is pending)
+            if deferred:
+                self._submit_insertion(kf)  # threaded insertion does not refine the pose: T stands
+            else:
+                self._insert_keyframe(kf)
+                T = kf.T_world_cam.copy()  # local BA may have refined it
+            self.records.append(FrameRecord(frame.index, float(frame.t), ref, np.eye(4),
                                             T_prior, True, decision.reason))
         else:
             ref = len(self.keyframes) - 1
@@ -381,17 +432,19 @@ class SlamAgent:
         s = take() if take is not None else None
         if s is not None:
             T = self._apply_scale_correction(float(s), T)
-        if decision.is_keyframe and self.cfg.mapping.scale_anchor:
+        if decision.is_keyframe and self.cfg.mapping.scale_anchor and not self.cfg.mapping.deferred_insertion:
             with self._map_lock():
                 s = self.mapper.take_scale_anchor()
             if s is not None:
                 T = self._apply_scale_correction(s, T)
+        self._last_T = T
         return T
 
     def _apply_scale_correction(self, s: float, T_last: np.ndarray) -> np.ndarray:
         """Scale the world about its origin (the first camera) by ``s``: Gaussian means and
         sizes, keyframe poses and depths, every frame's pose, the keyframer's covisibility
         points and the prior's state (``motion_prior.scale_init``). Returns ``T_last`` scaled."""
+        self._join_insertion()  # deferred_insertion: the keyframe in flight must be rescaled too
         import math
 
         with self._map_lock():

@@ -355,6 +355,15 @@ class MappingConfig:
     tracking thread waits about one mapping step for the lock. metrics.json
     ``mapping_schedules`` counts schedules started, completed and dropped, and the steps."""
 
+    deferred_insertion: bool = False
+    """With ``threaded``: a keyframe's insertion (seeding, the render at its pose, the tracking
+    template, the scale anchor) runs after the frame's pose is returned, in a helper thread,
+    and the next frame waits for it before it is tracked (ours). The estimate is the same as
+    without it, to the scheduling of the threads. The frame that became a keyframe no longer
+    pays for its insertion: on a live stream that time overlaps with the wait for the next
+    frame. The scale anchor's rescale then comes at the start of the next frame. The time the
+    next frame waited is the ``insertion_wait`` stage of ``timing``."""
+
     final_iterations: int = 0
     """Extra mapping steps over all keyframes at the end of a run (ours; 0 = none)."""
 
@@ -753,6 +762,9 @@ def _validate(obj: Any, prefix: str) -> None:
         if obj.threaded_preempt and not obj.threaded:
             raise ConfigError(f"{prefix}threaded_preempt: needs {prefix}threaded: true (it preempts the "
                               "mapping thread)")
+        if obj.deferred_insertion and not obj.threaded:
+            raise ConfigError(f"{prefix}deferred_insertion: needs {prefix}threaded: true (the insertion "
+                              "runs beside tracking, against the published map snapshot)")
         if obj.coarse_factor < 1:
             raise ConfigError(f"{prefix}coarse_factor: must be >= 1, got {obj.coarse_factor}")
         for name in ("lambda_color", "lambda_ssim", "lambda_depth", "lambda_depth_metric", "lambda_gravity"):

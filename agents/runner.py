@@ -73,6 +73,19 @@ def speed_metrics(agent: SlamAgent, frames: int, elapsed: float) -> dict:
     }
 
 
+def _imu_scale(seq, t: np.ndarray, T_est: np.ndarray) -> dict | None:
+    """The estimate's metric scale as the IMU sees it (cgsim.eval.imu_scale; no ground truth used):
+    None without a gyroscope or a known camera-IMU transform, else the fit or the reason it failed."""
+    from cgsim.eval import imu_scale_check
+
+    if len(seq.imu) < 2 or seq.imu.gyro is None or not seq.T_cam_imu_known:
+        return None
+    try:
+        return imu_scale_check(t, T_est, seq.imu, seq.T_cam_imu).to_dict()
+    except ValueError as e:  # too short a run, frames outside the IMU's span: say so, keep the run
+        return {"error": str(e)}
+
+
 def _render_metrics(agent: SlamAgent) -> dict:
     """PSNR / SSIM of the final map rendered at every keyframe's (refined) pose."""
     from cgsim.eval import psnr, ssim
@@ -224,7 +237,8 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         if bar is not None:
             bar.update(1)
             if agent.records[-1].is_keyframe:
-                bar.set_postfix(kf=len(agent.keyframes), gauss=len(agent.gmap), refresh=False)
+                # the mapper's own counts: the agent's accessors would wait for a deferred insertion
+                bar.set_postfix(kf=len(agent.mapper.keyframes), gauss=len(agent.mapper.gmap), refresh=False)
     agent.finish()
     elapsed = time.perf_counter() - t0
     cpu = time.process_time() - c0
@@ -245,6 +259,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     except Exception as e:  # evaluation must not lose the run's outputs
         metrics.update({"ate_rmse_m": float("nan"), "ate_rmse_sim3_m": float("nan"), "ate_error": str(e)})
     metrics.update(_render_metrics(agent))
+    metrics["imu_scale"] = _imu_scale(seq, t, T_est)
     metrics.update({
         "frames": n,
         "keyframes": len(agent.keyframes),

@@ -6,6 +6,8 @@
 # 2-core machine the whole agent runs at 9.9-22 frames/s on the hall and office cases (the
 # synchronous default: 3.3-4.8 per CPU second on hall fast and square), and mapping takes as many steps per keyframe as the keyframe rate
 # leaves (2-3 on hall fast/square, 10 when synchronous) with about the same ATE.
+# Live at 10 Hz (--stream-rate 1) a keyframe frame no longer waits for its own insertion: median
+# latency 56-76 ms on hall fast, 59-71 on square in 9 of 10 runs (session 10; 78-121 / 88-107 without).
 # Not the default: a threaded run is not reproducible to the bit (it depends on timing).
 tracking:
   gn_template: keyframe          # align to the last keyframe's image, not to the map rendered at the prior
@@ -18,3 +20,4 @@ mapping:
   scale_anchor_statistic: median
   threaded: true                 # mapping in a background thread ...
   threaded_preempt: true         # ... whose keyframe schedule a new keyframe cuts short
+  deferred_insertion: true       # a keyframe's insertion runs after its pose is out (session 10)

@@ -9,7 +9,8 @@ import torch
 
 from agents.config import SlamConfig
 from agents.runner import run_slam
-from cgsim.datasets import DatasetWriter, read_tum_trajectory
+from cgsim.datasets import DatasetWriter, load_sequence, read_tum_trajectory
+from cgsim.eval import imu_scale_check
 from cgsim.geometry import se3_from_rt, so3_exp, so3_log
 from cgsim.splat.rasterize import render
 from cgsim.types import CameraIntrinsics, ImuNoise, ImuSamples
@@ -75,6 +76,30 @@ def test_run_slam_writes_everything(dataset, tmp_path):
     assert saved["depth_model"] == "simulated" and saved["depth_model_uses_ground_truth"]
     assert m["ate_rmse_m"] < 0.05  # 8 frames, 10 cm of motion: a loose sanity bound
     assert SlamConfig.from_yaml(out / "config.yaml").mapping.iterations_per_keyframe == 8
+    # the IMU's view of the scale, from the written trajectory and the dataset's own IMU
+    seq = load_sequence(dataset)
+    direct = imu_scale_check(t, T, seq.imu, seq.T_cam_imu).to_dict()
+    assert saved["imu_scale"].keys() == direct.keys()
+    for k, v in direct.items():
+        np.testing.assert_allclose(saved["imu_scale"][k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+    assert direct["windows"] == 1 and direct["frames"] == 8  # 0.7 s of frames: one 1 s window
+
+
+def test_imu_scale_in_metrics_is_none_or_a_reason_when_it_cannot_be_had(dataset):
+    from agents.runner import _imu_scale
+
+    seq = load_sequence(dataset)
+    t = 0.1 * np.arange(len(seq))
+    T = np.asarray(seq.gt_poses)
+    assert _imu_scale(seq, t, T)["frames"] == len(seq)
+    seq.T_cam_imu_known = False  # a real TUM folder: the camera-IMU transform is a guess
+    assert _imu_scale(seq, t, T) is None
+    seq = load_sequence(dataset)
+    seq.imu = ImuSamples(seq.imu.t, seq.imu.accel, None)  # accelerometer only (TUM RGB-D)
+    assert _imu_scale(seq, t, T) is None
+    seq = load_sequence(dataset)
+    err = _imu_scale(seq, t[:3], T[:3])  # too short for a window: said, not raised
+    assert set(err) == {"error"} and "no window" in err["error"]
 
 
 _RUN_IN_CHILD = """
@@ -178,6 +203,62 @@ def test_threaded_mapping_runs_every_keyframe_and_accounts_for_its_schedules(dat
     else:
         # finish() waits for the last schedule, which nothing preempts
         assert ms["completed"] >= 1 and ms["steps"] >= n_it, ms
+
+
+def test_deferred_insertion_gives_the_same_run_and_joins_every_keyframe(dataset, tmp_path):
+    """mapping.deferred_insertion: the keyframe insertion runs after process() returns and the next
+    frame joins it, so the estimate is the one without it. With no mapping steps the threaded run
+    is deterministic, and the trajectories must agree to the bit, the scale anchor's rescales
+    included (deferred to the next frame). Every keyframe's insertion is joined once."""
+    base = {"tracking": {"gn_template": "keyframe", "gn_keyframe_depth": "estimate"},
+            "mapping": {"iterations_per_keyframe": 0, "threaded": True, "scale_anchor": True,
+                        "scale_anchor_min_keyframes": 1}}
+    runs = {}
+    for deferred in (False, True):
+        d = {"tracking": base["tracking"], "mapping": {**base["mapping"], "deferred_insertion": deferred}}
+        out = tmp_path / f"deferred_{deferred}"
+        runs[deferred] = run_slam(dataset, out, SlamConfig.from_dict(d), depth_model="oracle", motion_prior="imu",
+                                  progress=False, record=False)
+    a, b = tmp_path / "deferred_False", tmp_path / "deferred_True"
+    assert runs[True]["scale_corrections"]["count"] >= 1  # the deferred anchor was exercised
+    assert runs[True]["scale_corrections"] == runs[False]["scale_corrections"]
+    for name in ("trajectory.txt", "keyframes.txt"):
+        assert (a / name).read_text() == (b / name).read_text(), name
+    waits = runs[True]["timing"]["insertion_wait"]["calls"]
+    assert waits == runs[True]["keyframes"] and "insertion_wait" not in runs[False]["timing"]
+    # with mapping steps (timing-dependent): still a sound run, keyframe frames on their keyframes
+    d = {"tracking": base["tracking"], "mapping": {**base["mapping"], "iterations_per_keyframe": 8,
+                                                   "threaded_preempt": True, "deferred_insertion": True}}
+    m = run_slam(dataset, tmp_path / "live", SlamConfig.from_dict(d), depth_model="oracle", motion_prior="imu",
+                 progress=False, record=False, stream_rate=1.0)
+    assert m["ate_rmse_m"] < 0.05, m["ate_rmse_m"]
+    t, T = read_tum_trajectory(tmp_path / "live" / "trajectory.txt")
+    tk, Tk = read_tum_trajectory(tmp_path / "live" / "keyframes.txt")
+    idx = np.searchsorted(t, tk)
+    np.testing.assert_allclose(t[idx], tk, atol=1e-9)
+    np.testing.assert_allclose(T[idx], Tk, atol=1e-6)  # a keyframe frame's pose is its keyframe's
+
+
+def test_a_failed_deferred_insertion_is_raised_on_the_next_frame(dataset):
+    """An error inside the helper thread is not lost: the next process() re-raises it."""
+    from agents.agent import SlamAgent
+    from cgsim.models.depth import depth_model_from_config
+
+    seq = load_sequence(dataset)
+    cfg = SlamConfig().replace(depth={"model": "oracle"},
+                               mapping={"threaded": True, "deferred_insertion": True, "iterations_per_keyframe": 0})
+    agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, depth_model_from_config(cfg.depth), motion_prior="imu")
+    agent.process(seq.frame(0), seq.ground_truth(0))
+
+    def broken(kf, optimize=True):
+        raise RuntimeError("seeding failed")
+
+    agent.mapper.add_keyframe = broken
+    agent.force_keyframe()
+    with pytest.raises(RuntimeError, match="seeding failed"):
+        for i in range(1, len(seq)):
+            agent.process(seq.frame(i), seq.ground_truth(i))
+    assert agent._insertion is None and agent._claims == 0 and not agent._claim_event.is_set()
 
 
 def test_stream_rate_paces_the_frames_and_reports_whether_the_agent_kept_up(dataset, tmp_path):

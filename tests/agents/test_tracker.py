@@ -339,6 +339,8 @@ def test_gn_template_choices_are_validated():
         SlamConfig.from_dict({"mapping": {"scale_anchor_min_keyframes": 0}})
     with pytest.raises(ConfigError, match="mapping.threaded_preempt: needs mapping.threaded"):
         SlamConfig.from_dict({"mapping": {"threaded_preempt": True}})
+    with pytest.raises(ConfigError, match="mapping.deferred_insertion: needs mapping.threaded"):
+        SlamConfig.from_dict({"mapping": {"deferred_insertion": True}})
 
 
 def test_the_keyframe_tracking_and_realtime_presets_load():
@@ -350,10 +352,12 @@ def test_the_keyframe_tracking_and_realtime_presets_load():
     assert cfg.tracking.gn_template == "keyframe" and cfg.tracking.gn_keyframe_depth == "estimate"
     assert cfg.mapping.scale_anchor and cfg.mapping.scale_anchor_statistic == "median"
     assert cfg.mapping.align_gain == 1.0 and cfg.mapping.planar_depth
-    # realtime.yaml is the same agent with preemptible threaded mapping, nothing else
+    # realtime.yaml is the same agent with preemptible threaded mapping and deferred keyframe
+    # insertion, nothing else
     rt = load_config(Path(__file__).resolve().parents[2] / "agents" / "configs" / "realtime.yaml")
-    assert rt.mapping.threaded and rt.mapping.threaded_preempt and not cfg.mapping.threaded
-    assert rt.replace(mapping={"threaded": False, "threaded_preempt": False}) == cfg
+    assert rt.mapping.threaded and rt.mapping.threaded_preempt and rt.mapping.deferred_insertion
+    assert not cfg.mapping.threaded
+    assert rt.replace(mapping={"threaded": False, "threaded_preempt": False, "deferred_insertion": False}) == cfg
 
 
 def test_keyframe_template_exposure_gain_compares_the_same_surface_points(scene):
