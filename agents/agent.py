@@ -117,6 +117,7 @@ class SlamAgent:
         # (thread, [exception]) until the next frame, finish() or an accessor joins it
         self._insertion: tuple[threading.Thread, list] | None = None
         self._last_T: np.ndarray | None = None  # the pose process() last returned
+        self._anchor_due = False  # a joined insertion's scale anchor, not yet taken (deferred_insertion)
 
     # ---------------------------------------------------------------- accessors
 
@@ -189,8 +190,9 @@ class SlamAgent:
 
     def _insert_keyframe(self, kf: Keyframe) -> None:
         if self.cfg.mapping.threaded:
-            # the keyframe is registered (and seeded) right away so frames can reference it;
-            # its optimisation steps run in the background, interleaved with tracking
+            # the keyframe is registered (and seeded) before the next frame is tracked (right away,
+            # or in the helper thread with deferred_insertion); its optimisation steps run in the
+            # background, interleaved with tracking
             with self.timer("mapping"), self._map_lock():
                 self.mapper.add_keyframe(kf, optimize=False)
                 self._queue.append(kf)
@@ -217,9 +219,9 @@ class SlamAgent:
         self._insertion = (th, err)
         th.start()
 
-    def _join_insertion(self) -> None:
-        """Wait for a deferred keyframe insertion, then apply the scale anchor it asks for (what
-        the synchronous path does right after the insertion). No-op without one."""
+    def _wait_insertion(self) -> None:
+        """Wait for a deferred keyframe insertion (no-op without one, or on its own thread) and
+        re-raise its error. Its scale anchor is then due (``_anchor_due``)."""
         p = self._insertion
         if p is None or threading.current_thread() is p[0]:
             return
@@ -228,12 +230,26 @@ class SlamAgent:
             th.join()
         self._insertion = None
         if err:
+            # the keyframe frame's record points at a keyframe that never arrived
+            if self.records and self.records[-1].ref_kf >= len(self.mapper.keyframes):
+                self.records.pop()
             raise err[0]
-        if self.cfg.mapping.scale_anchor:
-            with self._map_lock():
-                s = self.mapper.take_scale_anchor()
-            if s is not None:
-                self._last_T = self._apply_scale_correction(s, self._last_T)
+        self._anchor_due = self.cfg.mapping.scale_anchor
+
+    def _join_insertion(self) -> None:
+        """Wait for a deferred keyframe insertion, then apply the scale anchor it asks for to the
+        last returned pose: what the synchronous path does right after the insertion, one frame
+        later. Runs on the thread that joins (tracking, or a caller of an accessor)."""
+        self._wait_insertion()
+        if self._anchor_due:
+            self._last_T = self._take_scale_anchor(self._last_T)
+
+    def _take_scale_anchor(self, T: np.ndarray) -> np.ndarray:
+        """Apply the world rescale ``mapping.scale_anchor`` asks for now; returns ``T`` rescaled."""
+        self._anchor_due = False
+        with self._map_lock():
+            s = self.mapper.take_scale_anchor()
+        return self._apply_scale_correction(s, T) if s is not None else T
 
     def _set_last_kf(self, kf: Keyframe) -> None:
         with self.timer("keyframe_render"):
@@ -341,6 +357,10 @@ class SlamAgent:
     def process(self, frame: Frame, gt: GroundTruth | None = None) -> np.ndarray:
         """Track ``frame`` and update the map; returns the T_world_cam estimate [4, 4].
 
+        With ``mapping.deferred_insertion`` a keyframe frame returns before its insertion ends,
+        and its returned pose is from before that keyframe's scale anchor (the next frame, or
+        any accessor, applies it; the written trajectory carries every rescale).
+
         ``gt`` is only handed to a depth model that says it uses ground truth.
         """
         self._join_insertion()  # mapping.deferred_insertion: the last keyframe is in the map now
@@ -401,7 +421,7 @@ class SlamAgent:
                 p_now = vig.params.copy()
                 kf_raw = self._kf_raw
                 with self._map_lock():
-                    for old_kf in self.keyframes:
+                    for old_kf in self.mapper.keyframes:  # not the accessor: it joins an insertion
                         ent = kf_raw.get(old_kf.index)
                         if ent is None:
                             continue
@@ -433,10 +453,9 @@ class SlamAgent:
         if s is not None:
             T = self._apply_scale_correction(float(s), T)
         if decision.is_keyframe and self.cfg.mapping.scale_anchor and not self.cfg.mapping.deferred_insertion:
-            with self._map_lock():
-                s = self.mapper.take_scale_anchor()
-            if s is not None:
-                T = self._apply_scale_correction(s, T)
+            T = self._take_scale_anchor(T)
+        elif self._anchor_due:  # the scale_init rescale above joined this frame's insertion
+            T = self._take_scale_anchor(T)
         self._last_T = T
         return T
 
@@ -444,7 +463,7 @@ class SlamAgent:
         """Scale the world about its origin (the first camera) by ``s``: Gaussian means and
         sizes, keyframe poses and depths, every frame's pose, the keyframer's covisibility
         points and the prior's state (``motion_prior.scale_init``). Returns ``T_last`` scaled."""
-        self._join_insertion()  # deferred_insertion: the keyframe in flight must be rescaled too
+        self._wait_insertion()  # deferred_insertion: the keyframe in flight must be rescaled too
         import math
 
         with self._map_lock():

@@ -515,7 +515,7 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
         for e in client.step():
             dk.on_remote_encoding(e)
         if progress:
-            print(f"\rframe {i + 1}/{n} kf={len(agent.keyframes)} remote={len(client.remote)}", end="", flush=True)
+            print(f"\rframe {i + 1}/{n} kf={len(agent.mapper.keyframes)} remote={len(client.remote)}", end="", flush=True)
     agent.finish()
     kfs = agent.keyframes
     msg = build_submap_message(client.agent_id, submap_id, seq.intrinsics, agent.gmap, [k.rgb for k in kfs],

@@ -357,12 +357,14 @@ class MappingConfig:
 
     deferred_insertion: bool = False
     """With ``threaded``: a keyframe's insertion (seeding, the render at its pose, the tracking
-    template, the scale anchor) runs after the frame's pose is returned, in a helper thread,
-    and the next frame waits for it before it is tracked (ours). The estimate is the same as
-    without it, to the scheduling of the threads. The frame that became a keyframe no longer
-    pays for its insertion: on a live stream that time overlaps with the wait for the next
-    frame. The scale anchor's rescale then comes at the start of the next frame. The time the
-    next frame waited is the ``insertion_wait`` stage of ``timing``."""
+    template) runs after the frame's pose is returned, in a helper thread, and the next frame
+    waits for it before it is tracked (ours). The frame that became a keyframe no longer pays
+    for its insertion: on a live stream that time overlaps with the wait for the next frame.
+    The states the next frame sees are those without it, up to the threads' timing, but the
+    scale anchor's rescale (``scale_anchor``) comes when the insertion is joined, so the pose
+    returned for a keyframe frame is from before it (the written trajectory has it). The time
+    spent waiting for insertions (by the next frame, or by an accessor such as ``keyframes``)
+    is the ``insertion_wait`` stage of ``timing``."""
 
     final_iterations: int = 0
     """Extra mapping steps over all keyframes at the end of a run (ours; 0 = none)."""

@@ -82,8 +82,8 @@ def _imu_scale(seq, t: np.ndarray, T_est: np.ndarray) -> dict | None:
         return None
     try:
         return imu_scale_check(t, T_est, seq.imu, seq.T_cam_imu).to_dict()
-    except ValueError as e:  # too short a run, frames outside the IMU's span: say so, keep the run
-        return {"error": str(e)}
+    except Exception as e:  # too short a run, bad IMU timestamps...: say so, never lose the run's metrics
+        return {"error": f"{type(e).__name__}: {e}"}
 
 
 def _render_metrics(agent: SlamAgent) -> dict:

@@ -32,10 +32,18 @@ run's is. One lam is shared by every window; p_vis is the IMU's position
 lam is map units per metre. ``scale = 1 / lam`` is the factor that makes the trajectory metric,
 the same convention as a Sim(3) alignment's scale onto ground truth. Its ``std`` is the larger
 of two: the fit's residuals under a white-noise assumption, and a jackknife over the windows,
-which also holds when the tracking errors are correlated within a window, as real runs' are
-(docs/slam.md "Session 10" compares both with the scale ground truth asks for). What is observable is the motion the quadratics cannot absorb (head bob, sway, a
-turn), not the cruise. So a straight walk at constant speed tells the IMU little, whatever its
-length.
+which also holds when the tracking errors are correlated within a window (not for drift
+correlated across windows; docs/slam.md "Session 10" compares the std with the scale ground
+truth asks for). What is observable is the motion the quadratics cannot absorb (head bob, sway, a
+turn), not the cruise. So a straight walk at constant speed tells this check little, whatever
+its length.
+
+Why 1 s. Longer windows keep more of the slow motion, and the spread falls, but nothing here
+estimates the IMU's biases, and the gyro's angle random walk leaks gravity into the integral.
+On ground-truth poses of our missions 1 s windows give the scale to 0.1-0.3 %, 2 s to 0.3-0.8 %,
+3 s up to 3.4 % off and 5 s up to 8.4 % off (docs/slam.md "Session 10"). A visual-inertial
+estimator that carries the biases and the velocity across windows can use more of the signal
+than this check does.
 """
 
 from __future__ import annotations
@@ -57,9 +65,9 @@ class ImuScaleResult:
     scale: multiply the trajectory's positions by this to make them metric (NaN when the fit
     gives no positive lam); std: its 1-sigma (the larger of the white-noise and the jackknife
     estimates, module docstring); lam: the fitted map units per metre, with lam_std (used for
-    std), lam_std_white and lam_std_jackknife (NaN below 3 windows); residual_m: RMS position
-    residual of the fit; windows / frames: how many windows and frames entered; window_s: the
-    window length.
+    std), lam_std_white and lam_std_jackknife (NaN below 3 windows); residual_m: the fit's
+    position residual, RMS per degree of freedom, in the trajectory's units (about the tracking
+    jitter); windows / frames: how many windows and frames entered; window_s: the window length.
     """
 
     scale: float
@@ -172,6 +180,7 @@ def imu_scale_check(t: np.ndarray, T_world_cam: np.ndarray, imu: ImuSamples, T_c
     # with F and p projected off the window's quadratic (per axis), lam = sum f.y / sum f.f.
     num, den, m_rows = [], [], 0
     yy = []
+    f_total = 0.0  # sum of |F|^2 before the projection: the scale of "no signal left"
     for a, b in starts:
         tau = t[a:b + 1] - t[a]
         # the world rotation of the gyro's frame: chordal mean over the window of R_world_imu R_b^T
@@ -184,17 +193,20 @@ def imu_scale_check(t: np.ndarray, T_world_cam: np.ndarray, imu: ImuSamples, T_c
         Q, _ = np.linalg.qr(tau[:, None] ** np.arange(deg + 1)[None, :])
         f = F - Q @ (Q.T @ F)
         y = P[a:b + 1] - Q @ (Q.T @ P[a:b + 1])
+        f_total += float(np.sum(F * F))
         num.append(float(np.sum(f * y)))
         den.append(float(np.sum(f * f)))
         yy.append((f, y))
         m_rows += 3 * (b - a + 1)
     num_a, den_a = np.asarray(num), np.asarray(den)
     N, D = float(num_a.sum()), float(den_a.sum())
+    if not D > 1e-12 * f_total:
+        D = 0.0  # the quadratics took all the IMU signal (a constant-velocity line): unobservable
     lam = N / D if D > 0 else float("nan")
     rss = sum(float(np.sum((y - lam * f) ** 2)) for f, y in yy) if D > 0 else float("nan")
     dof = max(m_rows - 3 * (deg + 1) * len(starts) - 1, 1)
     sigma2 = rss / dof
-    lam_std_white = float(np.sqrt(sigma2 / D)) if D > 0 else float("inf")
+    lam_std_white = float(np.sqrt(sigma2 / D)) if D > 0 else float("nan")
     # jackknife over windows: holds for errors correlated within a window (tracking drift is)
     nw = len(starts)
     if nw >= 3 and D > 0 and np.all(D - den_a > 0):

@@ -239,6 +239,45 @@ def test_deferred_insertion_gives_the_same_run_and_joins_every_keyframe(dataset,
     np.testing.assert_allclose(T[idx], Tk, atol=1e-6)  # a keyframe frame's pose is its keyframe's
 
 
+def test_deferred_insertion_keeps_the_rescale_order_of_scale_init_and_the_anchor(dataset):
+    """A motion_prior.scale_init rescale on a keyframe frame joins that frame's insertion, and the
+    anchor then follows it in the same frame, in the synchronous order: same trajectory, same
+    rescales. Returned poses agree on every frame that is not a keyframe (a keyframe frame's is
+    from before its anchor when deferred)."""
+    from agents.agent import SlamAgent
+    from cgsim.models.depth import depth_model_from_config
+
+    seq = load_sequence(dataset)
+    out = {}
+    for deferred in (False, True):
+        cfg = SlamConfig.from_dict({"depth": {"model": "oracle"},
+                                    "tracking": {"gn_template": "keyframe", "gn_keyframe_depth": "estimate"},
+                                    "mapping": {"iterations_per_keyframe": 0, "threaded": True,
+                                                "scale_anchor": True, "scale_anchor_min_keyframes": 1,
+                                                "deferred_insertion": deferred}})
+        agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, depth_model_from_config(cfg.depth), motion_prior="imu")
+        fired = []
+
+        def take(agent=agent, fired=fired):  # a scale_init estimate, on the second keyframe frame
+            kfs = sum(r.is_keyframe for r in agent.records)
+            if kfs == 2 and agent.records[-1].is_keyframe and not fired:
+                fired.append(len(agent.records) - 1)
+                return 1.05
+            return None
+
+        agent.prior.take_scale_correction = take
+        poses = [agent.process(seq.frame(i), seq.ground_truth(i)) for i in range(len(seq))]
+        agent.finish()
+        assert fired, "the test's scale_init rescale never fired"
+        out[deferred] = (agent.trajectory[1], agent.scale_corrections, poses, [r.is_keyframe for r in agent.records])
+    (Ta, sca, pa, kfa), (Tb, scb, pb, kfb) = out[False], out[True]
+    assert kfa == kfb and sca == scb and len(sca) >= 2, (sca, scb)
+    np.testing.assert_array_equal(Ta, Tb)
+    for i, is_kf in enumerate(kfa):
+        if not is_kf:
+            np.testing.assert_array_equal(pa[i], pb[i], err_msg=f"frame {i}")
+
+
 def test_a_failed_deferred_insertion_is_raised_on_the_next_frame(dataset):
     """An error inside the helper thread is not lost: the next process() re-raises it."""
     from agents.agent import SlamAgent
@@ -259,6 +298,9 @@ def test_a_failed_deferred_insertion_is_raised_on_the_next_frame(dataset):
         for i in range(1, len(seq)):
             agent.process(seq.frame(i), seq.ground_truth(i))
     assert agent._insertion is None and agent._claims == 0 and not agent._claim_event.is_set()
+    # the keyframe frame whose insertion failed left no record pointing at a missing keyframe
+    assert all(r.ref_kf < len(agent.keyframes) for r in agent.records)
+    assert len(agent.trajectory[1]) == len(agent.records)
 
 
 def test_stream_rate_paces_the_frames_and_reports_whether_the_agent_kept_up(dataset, tmp_path):

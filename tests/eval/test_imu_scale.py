@@ -120,7 +120,7 @@ def test_without_motion_beyond_a_quadratic_the_scale_is_unobservable():
     T[:, 0, 3] = 1.5 * t
     imu = ImuSamples(t_imu, np.tile(-G, (len(t_imu), 1)), np.zeros((len(t_imu), 3)))
     r = imu_scale_check(t, T, imu, np.eye(4))
-    assert not (np.isfinite(r.scale) and r.std < 0.5)
+    assert np.isnan(r.scale) and np.isnan(r.std) and np.isnan(r.lam)
 
 
 def test_bad_input_names_the_problem():
