@@ -227,6 +227,8 @@ class AgentLoop:
         self.cfg = slam_config
         self.intrinsics = intrinsics
         self.agent = SlamAgent(slam_config, intrinsics, T_cam_imu, depth_model)
+        self.T_cam_imu = None if T_cam_imu is None else np.asarray(T_cam_imu, dtype=np.float64)
+        self.imu_chunks: list = []  # the IMU samples the agent received, for the scale check (rescore)
         self.depth_model = depth_model
         self.encoder = encoder
         self.client = client
@@ -251,6 +253,9 @@ class AgentLoop:
         from agents.collab_client import apply_advice
 
         t0 = time.perf_counter()
+        imu = getattr(frame, "imu", None)
+        if imu is not None and len(imu):
+            self.imu_chunks.append(imu)
         if self.dk is not None:
             apply_advice(self.agent, self.dk.on_frame(frame.rgb))
         t1 = time.perf_counter()
@@ -310,9 +315,27 @@ class AgentLoop:
         return done
 
 
+def _write_agent_imu(loop: AgentLoop, d: Path) -> bool:
+    """agents/<name>/imu0/data.csv (EuRoC): the IMU samples the agent received, so a re-score
+    can run the IMU scale check (cgsim.eval.imu_scale). Only with a gyroscope; True if written."""
+    from cgsim.datasets import write_euroc_imu
+    from cgsim.types import ImuSamples
+
+    chunks = [c for c in loop.imu_chunks if c.gyro is not None]
+    if not chunks or len(chunks) != len(loop.imu_chunks) or loop.T_cam_imu is None:
+        return False
+    imu = ImuSamples(np.concatenate([c.t for c in chunks]), np.concatenate([c.accel for c in chunks]),
+                     np.concatenate([c.gyro for c in chunks]))
+    keep = np.concatenate([[True], np.diff(imu.t) > 0])  # a sample delivered twice (a frame boundary) once
+    (d / "imu0").mkdir(parents=True, exist_ok=True)
+    write_euroc_imu(d / "imu0" / "data.csv", ImuSamples(imu.t[keep], imu.accel[keep], imu.gyro[keep]))
+    return True
+
+
 def write_agent_outputs(loop: AgentLoop, run_dir: Path) -> dict:
-    """agents/<name>/{trajectory.txt, keyframes.txt, map.ply, keyframes.npz}; gt/<name>.txt and
-    gt/<name>_keyframes.npz (ground truth for re-scoring without re-simulation)."""
+    """agents/<name>/{trajectory.txt, keyframes.txt, map.ply, keyframes.npz, imu0/data.csv};
+    gt/<name>.txt and gt/<name>_keyframes.npz (ground truth for re-scoring without
+    re-simulation). Returns the camera facts for run.json (with T_cam_imu when the IMU was kept)."""
     from cgsim.datasets import write_tum_trajectory
 
     a = loop.agent
@@ -345,7 +368,10 @@ def write_agent_outputs(loop: AgentLoop, run_dir: Path) -> dict:
     np.savez_compressed(g / f"{loop.name}_keyframes.npz", index=np.array(idx, dtype=np.int64),
                         depth=np.stack([loop.gt_kf_depth[i] for i in idx]) if idx
                         else np.zeros((0, K.height, K.width), np.float32))
-    return {"width": K.width, "height": K.height, "K": np.asarray(K.K).tolist()}
+    cam = {"width": K.width, "height": K.height, "K": np.asarray(K.K).tolist()}
+    if _write_agent_imu(loop, d):
+        cam["T_cam_imu"] = loop.T_cam_imu.tolist()
+    return cam
 
 
 # ------------------------------------------------------------------------------ the run

@@ -87,9 +87,25 @@ def _render_scores(map_path: Path, T_kf: np.ndarray, rgb: np.ndarray, gt_depth: 
             "depth_l1": float(np.mean(dl)) if dl else _nan()}
 
 
+def _imu_scale(d: Path, t: np.ndarray, T: np.ndarray, cam: dict) -> dict | None:
+    """The IMU scale check (cgsim.eval.imu_scale) of agents/<name>'s trajectory against the IMU it
+    received (agents/<name>/imu0/data.csv); None for runs that did not keep it (older ones, no gyro)."""
+    from cgsim.datasets import read_euroc_imu
+    from cgsim.eval import imu_scale_check
+
+    f = d / "imu0" / "data.csv"
+    if not f.is_file() or "T_cam_imu" not in cam:
+        return None
+    try:
+        return imu_scale_check(t, T, read_euroc_imu(f), np.asarray(cam["T_cam_imu"], dtype=np.float64)).to_dict()
+    except Exception as e:  # a short run, a damaged file: say so, keep the other metrics
+        return {"error": f"{type(e).__name__}: {e}"}
+
+
 def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     """Single-agent metrics of agents/<name> against gt/<name>: ATE (SE(3), Sim(3), origin),
-    RPE (1 frame), PSNR / SSIM / depth L1 of the final map rendered at the keyframes."""
+    RPE (1 frame), PSNR / SSIM / depth L1 of the final map rendered at the keyframes, and the
+    IMU scale check when the run kept the agent's IMU (``imu_scale``; no ground truth used)."""
     from cgsim.datasets import read_tum_trajectory
     from cgsim.eval import ate, rpe, trajectory_diagnostics
 
@@ -101,6 +117,7 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     tk, Tk = read_tum_trajectory(d / "keyframes.txt") if (d / "keyframes.txt").stat().st_size > 0 else \
         (np.zeros(0), np.zeros((0, 4, 4)))
     out["keyframes"] = int(len(tk))
+    out["imu_scale"] = _imu_scale(d, t, T, cam)
     gt_file = run_dir / "gt" / f"{name}.txt"
     if gt_file.is_file() and len(t) >= 3:
         tg, Tg = read_tum_trajectory(gt_file)

@@ -36,8 +36,15 @@ def test_run_folder_has_everything(tiny_runs):
     for name in ("mission.yaml", "metrics.json", "run.json", "report.md", "recording.rrd", "bandwidth.csv",
                  "agents/agent_0/trajectory.txt", "agents/agent_0/keyframes.txt", "agents/agent_0/map.ply",
                  "agents/agent_1/map.ply", "gt/agent_0.txt", "gt/agent_1.txt", "gt/agent_0_keyframes.npz",
-                 "global_map.ply", "global/agent_0.txt", "summary.json", "pairs.json"):
+                 "global_map.ply", "global/agent_0.txt", "summary.json", "pairs.json", "agents/agent_0/imu0/data.csv"):
         assert (d / name).is_file(), name
+    # the IMU each agent received (EuRoC), over the whole trajectory, for the scale check
+    from cgsim.datasets import read_euroc_imu, read_tum_trajectory
+    for n in ("agent_0", "agent_1"):
+        imu = read_euroc_imu(d / "agents" / n / "imu0" / "data.csv")
+        t, _ = read_tum_trajectory(d / "agents" / n / "trajectory.txt")
+        assert np.all(np.diff(imu.t) > 0) and imu.t[0] <= t[0] + 1e-6 and imu.t[-1] >= t[-1] - 1e-6, n
+        assert 190 <= len(imu) / (t[-1] - t[0]) <= 210, n  # the mission's 200 Hz, no gaps or repeats
     assert load_mission(d / "mission.yaml").slam_config() == load_mission("tiny").slam_config()
 
 
@@ -54,6 +61,8 @@ def test_metrics_schema(tiny_runs):
         assert a["bytes_up"] > a["submap_bytes"] > 0 and a["bytes_down"] > 0 and a["bytes_up_per_s"] > 0
         assert a["uploaded"] is True and a["encodings_sent"] == a["keyframes"]
         assert a["remote_encodings"] >= 1  # the other agent's keyframes, relayed by the server
+        s = a["imu_scale"]  # from agents/<name>/imu0: 11 frames at 5 fps make two 1 s windows
+        assert s["windows"] == 2 and s["frames"] == 10 and s["std"] > 0 and s["lam"] > 0, (name, s)
     assert isinstance(m["pairs"], list) and m["pairs"]
     for p in m["pairs"]:
         assert {"a", "b", "trans_err_m", "rot_err_deg", "seconds", "merged"} <= set(p)
@@ -120,6 +129,7 @@ def test_eval_rescores_to_the_same_numbers(tiny_runs, tmp_path, capsys):
         for k in ("ate_rmse_m", "psnr_db", "depth_l1", "keyframes", "bytes_up"):
             assert after["agents"][n][k] == before["agents"][n][k] or (
                 isinstance(before["agents"][n][k], float) and math.isnan(before["agents"][n][k])), (n, k)
+        assert after["agents"][n]["imu_scale"]["scale"] == before["agents"][n]["imu_scale"]["scale"], n
     assert after["global_ate_rmse_m"] == before["global_ate_rmse_m"] and after["rescored"] is True
 
 

@@ -42,6 +42,7 @@ def test_tiny_mission_distributed(tmp_path):
         assert a["frames"] == 11 and a["uploaded"] is True, n
         assert math.isfinite(a["ate_rmse_m"]) and a["bytes_up"] > a["submap_bytes"] > 0, n
         assert (d / "agents" / n / "map.ply").is_file() and (d / "datasets" / n / "rgb.txt").is_file()
+        assert a["imu_scale"]["windows"] == 2, n  # the agent process kept the IMU it read (imu0/data.csv)
     assert (d / "global_map.ply").is_file() and (d / "report.md").is_file()
     assert m["server"].get("submaps_received") == 2
     assert "loopback" in m["models"]["network"] and "impairments" in m["models"]["network"]
