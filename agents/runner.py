@@ -76,12 +76,14 @@ def speed_metrics(agent: SlamAgent, frames: int, elapsed: float) -> dict:
 def _imu_scale(seq, t: np.ndarray, T_est: np.ndarray) -> dict | None:
     """The estimate's metric scale as the IMU sees it (cgsim.eval.imu_scale; no ground truth used):
     None without a gyroscope or a known camera-IMU transform, else the fit or the reason it failed."""
-    from cgsim.eval import imu_scale_check
+    from cgsim.eval import camera_stamps_to_imu_clock, imu_scale_check
 
     if len(seq.imu) < 2 or seq.imu.gyro is None or not seq.T_cam_imu_known:
         return None
     try:
-        return imu_scale_check(t, T_est, seq.imu, seq.T_cam_imu).to_dict()
+        # a realism dataset's frame stamps may run on a drifting camera clock (calib.yaml says)
+        ts = ((seq.calib.get("realism") or {}).get("camera") or {}).get("time_sync")
+        return imu_scale_check(camera_stamps_to_imu_clock(t, ts), T_est, seq.imu, seq.T_cam_imu).to_dict()
     except Exception as e:  # too short a run, bad IMU timestamps...: say so, never lose the run's metrics
         return {"error": f"{type(e).__name__}: {e}"}
 

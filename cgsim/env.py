@@ -122,7 +122,9 @@ class CgsimParallelEnv(ParallelEnv):
                 gyro[:n] = frame.imu.gyro[:n]
             obs[name] = {"rgb": frame.rgb, "t": np.array([frame.t]), "imu_t": imu_t,
                          "imu_gyro": gyro, "imu_accel": accel, "imu_count": n}
-            infos[name] = {"T_world_cam": gt.T_world_cam, "depth": gt.depth, "K": gt.K, "gt_extra": gt.extra,
+            overflow = len(frame.imu) > m  # a frame after dropped ones carries their IMU too
+            infos[name] = {**({"imu_all": frame.imu} if overflow else {}),
+                           "T_world_cam": gt.T_world_cam, "depth": gt.depth, "K": gt.K, "gt_extra": gt.extra,
                            "t": frame.t, "frame": frame.index,
                            # realism: a dropped frame still returns an image; consumers skip it
                            "dropped": bool(gt.extra.get("dropped", False))}
@@ -177,6 +179,8 @@ def frame_from_observation(obs: dict, info: dict):
 
     n = int(obs["imu_count"])
     imu = ImuSamples(t=obs["imu_t"][:n].copy(), accel=obs["imu_accel"][:n].copy(), gyro=obs["imu_gyro"][:n].copy())
+    if info.get("imu_all") is not None:  # more samples than the fixed-size observation holds
+        imu = info["imu_all"]
     frame = Frame(index=int(info["frame"]), t=float(obs["t"][0]), rgb=obs["rgb"], imu=imu)
     gt = GroundTruth(T_world_cam=info["T_world_cam"], depth=info["depth"], K=info["K"],
                      extra=dict(info.get("gt_extra") or {}))

@@ -30,7 +30,7 @@ _EXPORTS = {
     ),
     "mapping": ("MapMetrics", "filter_by_opacity", "map_metrics", "sample_mesh_surface"),
     "lpips": ("LpipsResult", "LpipsWeightsError", "compute_lpips", "lpips_available", "lpips_unavailable_reason"),
-    "imu_scale": ("ImuScaleResult", "imu_scale_check"),
+    "imu_scale": ("ImuScaleResult", "imu_scale_check", "camera_stamps_to_imu_clock"),
     "plots": ("image_grid", "plot_bandwidth", "plot_errors_over_time", "plot_trajectories_topview"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}

@@ -55,7 +55,17 @@ import numpy as np
 from cgsim.geometry import so3_exp
 from cgsim.types import ImuSamples
 
-__all__ = ["ImuScaleResult", "imu_scale_check"]
+__all__ = ["ImuScaleResult", "imu_scale_check", "camera_stamps_to_imu_clock"]
+
+
+def camera_stamps_to_imu_clock(t: np.ndarray, time_sync: dict | None) -> np.ndarray:
+    """Frame stamps on the camera's clock -> the IMU's clock, for a camera whose clock error is
+    ``time_sync`` = {"offset_s", "drift_ppm"} (cgsim.sim.realism.TimeSync: stamp = t (1 + drift
+    1e-6) + offset; the IMU keeps the true clock). None: the clocks agree."""
+    t = np.asarray(t, dtype=np.float64)
+    if not time_sync:
+        return t
+    return (t - float(time_sync.get("offset_s", 0.0))) / (1.0 + 1e-6 * float(time_sync.get("drift_ppm", 0.0)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,7 +144,8 @@ def imu_scale_check(t: np.ndarray, T_world_cam: np.ndarray, imu: ImuSamples, T_c
                     window_s: float = 1.0) -> ImuScaleResult:
     """Fit the trajectory's scale against the IMU (module docstring).
 
-    t [N] s (strictly increasing, the IMU's clock); T_world_cam [N, 4, 4] the trajectory (any
+    t [N] s (strictly increasing, on the IMU's clock: see :func:`camera_stamps_to_imu_clock`
+    for a realism camera whose stamps drift); T_world_cam [N, 4, 4] the trajectory (any
     world frame, any scale); imu: the samples it was recorded with (gyro required); T_cam_imu
     [4, 4] IMU frame to camera frame. Frames outside the IMU's time span are left out. Raises
     ValueError naming what is wrong: no gyroscope, too few frames, bad shapes or timestamps.

@@ -167,6 +167,14 @@ class MissionWorld:
     def intrinsics(self, i: int):
         return self.envs[self.owner[i]]["env"].world.intrinsics
 
+    def T_cam_imu_of(self, i: int):
+        return self.envs[self.owner[i]]["env"].world.T_cam_imu
+
+    def time_sync(self, i: int) -> dict | None:
+        """Agent i's camera clock error (realism TimeSync as a dict), None when it has none."""
+        r = getattr(self.envs[self.owner[i]]["env"].world, "realism", None)
+        return None if r is None else r.camera_effects.to_dict().get("time_sync")
+
     def _advance_to(self, k: int) -> None:
         if k < self._k:
             raise ValueError(f"MissionWorld frames are read in lockstep; frame {k} was already passed")
@@ -229,6 +237,7 @@ class AgentLoop:
         self.agent = SlamAgent(slam_config, intrinsics, T_cam_imu, depth_model)
         self.T_cam_imu = None if T_cam_imu is None else np.asarray(T_cam_imu, dtype=np.float64)
         self.imu_chunks: list = []  # the IMU samples the agent received, for the scale check (rescore)
+        self.time_sync: dict | None = None  # the camera clock's error against the IMU's, if any (realism)
         self.depth_model = depth_model
         self.encoder = encoder
         self.client = client
@@ -371,6 +380,8 @@ def write_agent_outputs(loop: AgentLoop, run_dir: Path) -> dict:
     cam = {"width": K.width, "height": K.height, "K": np.asarray(K.K).tolist()}
     if _write_agent_imu(loop, d):
         cam["T_cam_imu"] = loop.T_cam_imu.tolist()
+        if loop.time_sync:
+            cam["time_sync"] = dict(loop.time_sync)  # frame stamps are on the camera's clock
     return cam
 
 
@@ -478,9 +489,11 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
         net.set_link(aid, SERVER_ID, spec.network.link_config(a.name, "up"))
         net.set_link(SERVER_ID, aid, spec.network.link_config(a.name, "down"))
         client = CollabClient(aid, make_agent_endpoint(aid, net.endpoint(aid), key, clock))
-        loops.append(AgentLoop(a.name, aid, cfg, world.intrinsics(i), world.T_cam_imu, depth_model, encoder, client,
-                               dynamic=enc_info["dynamic_keyframing"], match_threshold=spec.collab.match_threshold,
+        loops.append(AgentLoop(a.name, aid, cfg, world.intrinsics(i), world.T_cam_imu_of(i), depth_model, encoder,
+                               client, dynamic=enc_info["dynamic_keyframing"],
+                               match_threshold=spec.collab.match_threshold,
                                encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval))
+        loops[-1].time_sync = world.time_sync(i)
         loops[-1].start()
 
     bw_t: list[float] = []

@@ -360,6 +360,9 @@ def agent_main(argv: list[str] | None = None) -> int:
     loop = AgentLoop(args.agent, args.agent_id, cfg, seq.intrinsics, seq.T_cam_imu, depth_model, encoder, client,
                      dynamic=enc_info["dynamic_keyframing"], match_threshold=spec.collab.match_threshold,
                      encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval)
+    if not seq.T_cam_imu_known:
+        loop.T_cam_imu = None  # no imu0 / imu_scale for a dataset that does not say
+    loop.time_sync = ((seq.calib.get("realism") or {}).get("camera") or {}).get("time_sync")
     loop.start()
     bw = {"t": [], "up": [], "down": []}
 

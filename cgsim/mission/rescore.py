@@ -3,7 +3,8 @@
     metrics = score_run("runs/tiny")          # what ``cgsim eval runs/tiny`` prints
 
 Inputs (all written by a mission run, docs/missions.md): ``agents/<name>/{trajectory.txt,
-keyframes.txt, map.ply, keyframes.npz}``, ``gt/<name>.txt`` and ``gt/<name>_keyframes.npz``
+keyframes.txt, map.ply, keyframes.npz, imu0/data.csv}`` (the IMU one optional: older runs lack
+it), ``gt/<name>.txt`` and ``gt/<name>_keyframes.npz``
 (ground truth saved at run time), ``global/agent_<i>.txt`` + ``summary.json`` + ``pairs.json``
 (the server's merge), and ``run.json`` (facts of the run that files cannot give back: bytes
 on the wire, timings, models). The result is the metrics.json dict.
@@ -91,13 +92,18 @@ def _imu_scale(d: Path, t: np.ndarray, T: np.ndarray, cam: dict) -> dict | None:
     """The IMU scale check (cgsim.eval.imu_scale) of agents/<name>'s trajectory against the IMU it
     received (agents/<name>/imu0/data.csv); None for runs that did not keep it (older ones, no gyro)."""
     from cgsim.datasets import read_euroc_imu
-    from cgsim.eval import imu_scale_check
+    from cgsim.eval import camera_stamps_to_imu_clock, imu_scale_check
 
     f = d / "imu0" / "data.csv"
     if not f.is_file() or "T_cam_imu" not in cam:
         return None
     try:
-        return imu_scale_check(t, T, read_euroc_imu(f), np.asarray(cam["T_cam_imu"], dtype=np.float64)).to_dict()
+        imu = read_euroc_imu(f)
+        t_imu = camera_stamps_to_imu_clock(t, cam.get("time_sync"))  # realism: stamps on the camera clock
+        if imu.t[0] > t_imu[0] + 1e-3 or imu.t[-1] < t_imu[-1] - 1e-3:
+            return {"error": f"{f} covers {imu.t[0]:.3f}-{imu.t[-1]:.3f} s, the trajectory "
+                             f"{t_imu[0]:.3f}-{t_imu[-1]:.3f} s: truncated or not this run's"}
+        return imu_scale_check(t_imu, T, imu, np.asarray(cam["T_cam_imu"], dtype=np.float64)).to_dict()
     except Exception as e:  # a short run, a damaged file: say so, keep the other metrics
         return {"error": f"{type(e).__name__}: {e}"}
 

@@ -123,6 +123,21 @@ def test_without_motion_beyond_a_quadratic_the_scale_is_unobservable():
     assert np.isnan(r.scale) and np.isnan(r.std) and np.isnan(r.lam)
 
 
+def test_camera_stamps_map_back_to_the_imu_clock():
+    from cgsim.eval.imu_scale import camera_stamps_to_imu_clock
+
+    t = np.linspace(0.0, 10.0, 11)
+    ts = {"offset_s": 0.03, "drift_ppm": 100.0}  # the harsh realism preset's camera clock
+    stamps = t * (1 + 100e-6) + 0.03
+    np.testing.assert_allclose(camera_stamps_to_imu_clock(stamps, ts), t, atol=1e-12)
+    np.testing.assert_array_equal(camera_stamps_to_imu_clock(t, None), t)
+    # the check on drifting stamps is off; mapped back, it is exact again
+    tw, T, imu, T_ci = _walk()
+    off = imu_scale_check(tw * (1 + 100e-6) + 0.03, T, imu, T_ci)
+    ok = imu_scale_check(camera_stamps_to_imu_clock(tw * (1 + 100e-6) + 0.03, ts), T, imu, T_ci)
+    assert abs(ok.scale - 1.0) < 1e-3 < abs(off.scale - 1.0), (ok.scale, off.scale)
+
+
 def test_bad_input_names_the_problem():
     t, T, imu, T_ci = _walk(duration=3.0)
     with pytest.raises(ValueError, match="gyroscope"):

@@ -43,8 +43,16 @@ def test_run_folder_has_everything(tiny_runs):
     for n in ("agent_0", "agent_1"):
         imu = read_euroc_imu(d / "agents" / n / "imu0" / "data.csv")
         t, _ = read_tum_trajectory(d / "agents" / n / "trajectory.txt")
-        assert np.all(np.diff(imu.t) > 0) and imu.t[0] <= t[0] + 1e-6 and imu.t[-1] >= t[-1] - 1e-6, n
-        assert 190 <= len(imu) / (t[-1] - t[0]) <= 210, n  # the mission's 200 Hz, no gaps or repeats
+        # every 200 Hz sample from 0 to 2 s once: none lost or repeated at the frame boundaries
+        assert len(imu) == 401, (n, len(imu))
+        np.testing.assert_allclose(imu.t, 5e-3 * np.arange(401), atol=1e-9, err_msg=n)
+        # and it is this agent's IMU, in the trajectory's clock, with the right extrinsic: the
+        # check on the ground-truth poses gives the true scale (agent_1's IMU is noise-free)
+        from cgsim.eval import imu_scale_check
+        tg, Tg = read_tum_trajectory(d / "gt" / f"{n}.txt")
+        cam = json.loads((d / "run.json").read_text())["agents"][n]["camera"]
+        s = imu_scale_check(tg, Tg, imu, np.asarray(cam["T_cam_imu"]))
+        assert abs(s.scale - 1.0) < 0.01, (n, s)
     assert load_mission(d / "mission.yaml").slam_config() == load_mission("tiny").slam_config()
 
 
