@@ -96,3 +96,33 @@ def test_sweep_job_runs_in_a_spawned_worker(tmp_path):
     assert rows[0]["status"] == "ok", rows[0]
     assert rows[0]["agents"] == 2 and rows[0]["keyframes"] >= 2
     assert rows[1]["status"] == "error" and "apartment-notanumber" in rows[1]["error"]
+
+
+def test_rescore_imu_scale_handles_old_damaged_and_truncated_imu_files(tmp_path):
+    """agents/<name>/imu0 is optional (older runs): None without it; a damaged or truncated file
+    is reported as an error, never scored on part of the run, and never raised."""
+    import numpy as np
+
+    from cgsim.datasets import write_euroc_imu
+    from cgsim.mission.rescore import _imu_scale
+    from cgsim.types import ImuSamples
+
+    t = np.arange(0.0, 3.0 + 1e-9, 0.1)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, 0, 3] = t
+    cam = {"T_cam_imu": np.eye(4).tolist()}
+    d = tmp_path / "agent_0"
+    d.mkdir()
+    assert _imu_scale(d, t, T, cam) is None                          # no imu0: an older run
+    ti = np.arange(0.0, 3.0 + 1e-9, 0.005)
+    imu = ImuSamples(ti, np.tile([0.0, 0.0, 9.81], (len(ti), 1)), np.zeros((len(ti), 3)))
+    write_euroc_imu(d / "imu0" / "data.csv", imu)
+    assert set(_imu_scale(d, t, T, cam)) >= {"scale", "std"}         # a whole file is scored
+    assert _imu_scale(d, t, T, {}) is None                           # no T_cam_imu in run.json
+    text = (d / "imu0" / "data.csv").read_text().splitlines()
+    (d / "imu0" / "data.csv").write_text("\n".join(text[: len(text) // 2]) + "\n")
+    r = _imu_scale(d, t, T, cam)
+    assert set(r) == {"error"} and "covers" in r["error"], r         # truncated: refused
+    (d / "imu0" / "data.csv").write_bytes(b"\x00\xffnot a csv\n1,2\n")
+    r = _imu_scale(d, t, T, cam)
+    assert set(r) == {"error"}, r                                    # garbage: said, not raised
