@@ -433,13 +433,13 @@ class SlamAgent:
                             old_kf._cache.clear()
                             kf_raw[old_kf.index] = (raw_o, gain_o, p_now)
                 kf_raw[kf.index] = (raw, gain, p_now)
-            deferred = self.cfg.mapping.deferred_insertion
             ref = len(self.mapper.keyframes)  # its position once inserted (nothing else is pending)
-            if deferred:
+            if self.cfg.mapping.deferred_insertion:
                 self._submit_insertion(kf)  # threaded insertion does not refine the pose: T stands
             else:
                 self._insert_keyframe(kf)
                 T = kf.T_world_cam.copy()  # local BA may have refined it
+                self._anchor_due = self.cfg.mapping.scale_anchor  # as a joined deferred insertion
             self.records.append(FrameRecord(frame.index, float(frame.t), ref, np.eye(4),
                                             T_prior, True, decision.reason))
         else:
@@ -452,9 +452,7 @@ class SlamAgent:
         s = take() if take is not None else None
         if s is not None:
             T = self._apply_scale_correction(float(s), T)
-        if decision.is_keyframe and self.cfg.mapping.scale_anchor and not self.cfg.mapping.deferred_insertion:
-            T = self._take_scale_anchor(T)
-        elif self._anchor_due:  # the scale_init rescale above joined this frame's insertion
+        if self._anchor_due:  # this frame's insertion is done (synchronous, or joined by scale_init above)
             T = self._take_scale_anchor(T)
         self._last_T = T
         return T

@@ -69,6 +69,13 @@ class Sequence:
         b = np.searchsorted(imu_ns, rgb.t_ns, side="right")
         self._bounds = np.concatenate([[0], b]).astype(np.int64)
 
+    @property
+    def camera_time_sync(self) -> dict | None:
+        """The camera clock's error against the IMU's ({"offset_s", "drift_ppm"}) when a realism
+        preset stamped the frames on its own clock (calib.yaml ``realism.camera.time_sync``), else
+        None. See cgsim.eval.camera_stamps_to_imu_clock."""
+        return ((self.calib.get("realism") or {}).get("camera") or {}).get("time_sync")
+
     def __len__(self) -> int:
         return len(self.rgb_paths)
 

@@ -362,7 +362,7 @@ def agent_main(argv: list[str] | None = None) -> int:
                      encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval)
     if not seq.T_cam_imu_known:
         loop.T_cam_imu = None  # no imu0 / imu_scale for a dataset that does not say
-    loop.time_sync = ((seq.calib.get("realism") or {}).get("camera") or {}).get("time_sync")
+    loop.time_sync = seq.camera_time_sync
     loop.start()
     bw = {"t": [], "up": [], "down": []}
 
