@@ -38,12 +38,15 @@ truth asks for). What is observable is the motion the quadratics cannot absorb (
 turn), not the cruise. So a straight walk at constant speed tells this check little, whatever
 its length.
 
-Why 1 s. Longer windows keep more of the slow motion, and the spread falls, but nothing here
-estimates the IMU's biases, and the gyro's angle random walk leaks gravity into the integral.
-On ground-truth poses of our missions 1 s windows give the scale to 0.1-0.3 %, 2 s to 0.3-0.8 %,
-3 s up to 3.4 % off and 5 s up to 8.4 % off (docs/slam.md "Session 10"). A visual-inertial
-estimator that carries the biases and the velocity across windows can use more of the signal
-than this check does.
+Why 1 s. Longer windows keep more of the slow motion, and the spread falls, but one rotation
+per window lets the gyro's angle random walk tilt the integral, and a tilt turns gravity into
+apparent acceleration. On ground-truth poses of our missions 1 s windows give the scale to
+0.1-0.3 %, 2 s to 0.3-0.8 %, 3 s up to 3.4 % off and 5 s up to 8.4 % off (docs/slam.md
+"Session 10"). The leak is the gyro's, not the accelerometer's: on a re-synthesised IMU without
+gyro noise, or with the rotation re-anchored to every frame's ground-truth pose, 5 s windows
+come within 0.3-1.5 % (what is left is the accelerometer's noise). Re-anchored to a *tracked* pose, the tracker's tilt jitter leaks
+instead, and on the runs the long windows come out further off than 1 s ones (docs/slam.md
+"Session 11"). So the check keeps one rotation per 1 s window.
 """
 
 from __future__ import annotations

@@ -42,6 +42,19 @@ def _cm(v):
     return None if v is None or not isinstance(v, (int, float)) or not math.isfinite(v) else 100.0 * v
 
 
+def _imu_scale_cell(r) -> str | None:
+    """``imu_scale`` (cgsim.eval.imu_scale, no ground truth) as "scale ± std"; "error" when the
+    check failed on this agent's files, None ("-") when it could not run (no gyro, no imu0)."""
+    if not isinstance(r, dict):
+        return None
+    if "error" in r:
+        return "error"
+    s, sd = r.get("scale"), r.get("std")
+    if not isinstance(s, (int, float)) or not math.isfinite(s):
+        return "n/a"
+    return f"{s:.3f} ± {sd:.3f}" if isinstance(sd, (int, float)) and math.isfinite(sd) else f"{s:.3f}"
+
+
 AGENT_COLUMNS = (
     ("ATE [cm]", lambda m: _cm(m.get("ate_rmse_m"))),
     ("ATE Sim3 [cm]", lambda m: _cm(m.get("ate_rmse_sim3_m"))),
@@ -56,6 +69,9 @@ AGENT_COLUMNS = (
     ("up [KB]", lambda m: None if m.get("bytes_up") is None else m["bytes_up"] / 1000.0),
     ("down [KB]", lambda m: None if m.get("bytes_down") is None else m["bytes_down"] / 1000.0),
     ("up [KB/s]", lambda m: None if m.get("bytes_up_per_s") is None else m["bytes_up_per_s"] / 1000.0),
+    # the scale the trajectory needs onto ground truth, and what the IMU alone makes of it
+    ("Sim3 scale", lambda m: m.get("sim3_scale")),
+    ("IMU scale", lambda m: _imu_scale_cell(m.get("imu_scale"))),
 )
 
 

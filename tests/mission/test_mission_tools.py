@@ -126,3 +126,22 @@ def test_rescore_imu_scale_handles_old_damaged_and_truncated_imu_files(tmp_path)
     (d / "imu0" / "data.csv").write_bytes(b"\x00\xffnot a csv\n1,2\n")
     r = _imu_scale(d, t, T, cam)
     assert set(r) == {"error"}, r                                    # garbage: said, not raised
+
+
+def test_agent_table_shows_both_scales_and_says_why_one_is_missing():
+    from cgsim.mission.report import AGENT_COLUMNS, compare_table, metrics_table
+
+    ok = {"scale": 0.9812, "std": 0.0412, "lam": 1.019}
+    m = {"agents": {"a": {"sim3_scale": 0.975, "imu_scale": ok},
+                    "b": {"sim3_scale": 1.02, "imu_scale": {"error": "imu0/data.csv: truncated"}},
+                    "c": {"imu_scale": None},
+                    "d": {"imu_scale": {"scale": math.nan, "std": math.nan}}}}
+    lines = metrics_table(m).splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]}
+    i, j = header.index("Sim3 scale"), header.index("IMU scale")
+    assert rows["a"][i] == "0.975" and rows["a"][j] == "0.981 ± 0.041"
+    assert rows["b"][j] == "error" and rows["c"][j] == "-" and rows["c"][i] == "-"
+    assert rows["d"][j] == "n/a"  # unobservable: the check's NaN
+    # the compare table keeps its six per-agent rows (ATE ... SSIM), not the scale strings
+    assert "IMU scale" not in compare_table({"r1": m, "r2": m}) and len(AGENT_COLUMNS) >= 8
