@@ -379,19 +379,20 @@ class SlamAgent:
             if self.cfg.tracking.depth_every_frame:
                 with self.timer("depth"):
                     depth_est = self._estimate_depth(frame, gt)
+            inertial = self._inertial_prior(frame)
             if self.cfg.mapping.threaded and self._snapshot is not None:
                 # no lock: the mapping thread keeps optimising while this frame is tracked
                 with self.timer("tracking"):
                     res = self.tracker.track(self._snapshot, frame.rgb, T_prior,
                                              None if depth_est is None else depth_est.depth,
-                                             use_prior=self._inertial_prior(frame),
+                                             use_prior=inertial, motion_prior=not inertial,
                                              depth_bias=self.mapper.render_depth_bias,
                                              keyframe=self._current_kf_template())
             else:
                 with self.timer("tracking"), self._map_lock():
                     res = self.tracker.track(self.mapper.gmap, frame.rgb, T_prior,
                                              None if depth_est is None else depth_est.depth,
-                                             use_prior=self._inertial_prior(frame),
+                                             use_prior=inertial, motion_prior=not inertial,
                                              depth_bias=self.mapper.render_depth_bias,
                                              keyframe=self._current_kf_template())
             T = res.T_world_cam

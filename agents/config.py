@@ -230,6 +230,19 @@ class TrackingConfig:
     gn_prior_sigma_rotation_rad: float = 0.005
     """Gauss-Newton: expected per-frame accuracy [rad] of the IMU (gyro) rotation prior (ours)."""
 
+    gn_motion_prior_sigma_translation_m: float = 0.0
+    """Gauss-Newton: the same pose term for a prior that is *not* inertial: constant velocity, or
+    an IMU without a gyroscope (a real TUM folder). Its expected per-frame accuracy [m]: a
+    walking hand's velocity changes by a few cm/s to tens of cm/s within one 0.1 s frame. The
+    term keeps a keyframe-template alignment from sliding along a weakly constrained direction
+    (forward, towards far walls), an error the constant-velocity prediction would then repeat
+    at every later frame. 0 (default) disables it: the paper's constant-velocity ablation
+    has no such term (ours; docs/slam.md "Session 11")."""
+
+    gn_motion_prior_sigma_rotation_rad: float = 0.0
+    """Gauss-Newton: the motion-model prior term's expected rotation accuracy [rad] per frame
+    (``gn_motion_prior_sigma_translation_m``; both must be > 0 to enable it)."""
+
     gn_prior_pixel_correlation: float = 4.0
     """Gauss-Newton: neighbouring photometric residuals are not independent; the photometric
     information is divided by this factor relative to the prior term (ours)."""
@@ -784,6 +797,11 @@ def _validate(obj: Any, prefix: str) -> None:
         if not (math.isfinite(obj.tilt_correction_gain) and 0.0 <= obj.tilt_correction_gain <= 1.0):
             raise ConfigError(f"{prefix}tilt_correction_gain: must be in [0, 1], got {obj.tilt_correction_gain!r}")
     if isinstance(obj, TrackingConfig):
+        for name in ("gn_prior_sigma_translation_m", "gn_prior_sigma_rotation_rad",
+                     "gn_motion_prior_sigma_translation_m", "gn_motion_prior_sigma_rotation_rad"):
+            v = getattr(obj, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(f"{prefix}{name}: must be a finite number >= 0 (0 disables the term), got {v!r}")
         if obj.downscale < 1:
             raise ConfigError(f"{prefix}downscale: must be >= 1, got {obj.downscale}")
         for name in ("min_keyframe_template_fraction", "min_keyframe_template_overlap"):

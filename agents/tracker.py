@@ -348,12 +348,14 @@ class Tracker:
 
     def track(self, gmap, rgb: np.ndarray, T_init: np.ndarray, depth_est: np.ndarray | None = None,
               method: str | None = None, use_prior: bool = False, depth_bias: float = 1.0,
-              keyframe: KeyframeTemplate | None = None) -> TrackResult:
+              keyframe: KeyframeTemplate | None = None, motion_prior: bool = False) -> TrackResult:
         """Optimise T_world_cam of image ``rgb`` [H, W, 3] from ``T_init`` against the fixed map.
 
         depth_est [H, W] metres (0 = unknown) enables the Pearson term (adam only).
         use_prior: ``T_init`` is an IMU prediction; GN adds the prior pose term
         (``gn_prior_sigma_*``) to its normal equations.
+        motion_prior: ``T_init`` is a motion-model prediction (constant velocity, or an IMU
+        without a gyroscope); GN adds the pose term with ``gn_motion_prior_sigma_*`` (off at 0).
         depth_bias: the rendered expected depth's bias median(D_render / D_true) measured by the
         mapper; GN divides the template depth by it (``gn_correct_depth_bias``).
         keyframe: the last keyframe's template; GN aligns the frame to it instead of to the map
@@ -367,7 +369,9 @@ class Tracker:
         elif method == "gauss_newton":
             b = float(depth_bias) if self.cfg.gn_correct_depth_bias and np.isfinite(depth_bias) else 1.0
             kt = keyframe if self.cfg.gn_template == "keyframe" else None
-            res = self._track_gn(gmap, rgb, T_init, self._prior_weights() if use_prior else None,
+            prior_w = (self._prior_weights() if use_prior else
+                       self._prior_weights(inertial=False) if motion_prior else None)
+            res = self._track_gn(gmap, rgb, T_init, prior_w,
                                  depth_scale=1.0 / float(np.clip(b, 0.8, 1.2)), keyframe=kt)
         else:
             raise ValueError(f"tracking.method: unknown {method!r} (expected 'gauss_newton' or 'adam')")
@@ -527,9 +531,13 @@ class Tracker:
         c = self.cfg
         return float(c.gn_depth_edge) if c.gn_edge_test == "planar" and c.gn_depth_edge > 0 else 0.0
 
-    def _prior_weights(self) -> np.ndarray | None:
-        """diag(W) of the prior pose term [6] (rho, phi) in 1/m^2, 1/rad^2; None when disabled."""
-        st, sr = self.cfg.gn_prior_sigma_translation_m, self.cfg.gn_prior_sigma_rotation_rad
+    def _prior_weights(self, inertial: bool = True) -> np.ndarray | None:
+        """diag(W) of the prior pose term [6] (rho, phi) in 1/m^2, 1/rad^2; None when disabled.
+        ``inertial``: the IMU's sigmas (``gn_prior_sigma_*``), else the motion model's
+        (``gn_motion_prior_sigma_*``)."""
+        c = self.cfg
+        st, sr = ((c.gn_prior_sigma_translation_m, c.gn_prior_sigma_rotation_rad) if inertial else
+                  (c.gn_motion_prior_sigma_translation_m, c.gn_motion_prior_sigma_rotation_rad))
         if st <= 0 or sr <= 0:
             return None
         return np.array([1 / st ** 2] * 3 + [1 / sr ** 2] * 3, dtype=np.float64)
