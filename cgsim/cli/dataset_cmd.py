@@ -27,6 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default=None,
                    help="sensor realism preset: clean, phone or harsh (docs/realism.md); default off")
     p.add_argument("--no-depth", action="store_true", help="do not write depth PNGs")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace recordings already in the agent folders (default: refuse)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -88,8 +90,17 @@ def config_from_args(args: argparse.Namespace):
 def run(args: argparse.Namespace) -> int:
     from cgsim.sim.export import export_dataset
 
+    from cgsim.cli.main import CliError
+
     config = config_from_args(args)
-    summary = export_dataset(config, args.out, write_depth=not args.no_depth, progress=not args.quiet)
-    print(f"wrote {summary['frames']} frames x {summary['agents']} agents to {args.out} "
+    try:
+        summary = export_dataset(config, args.out, write_depth=not args.no_depth, progress=not args.quiet,
+                                 overwrite=args.overwrite)
+    except FileExistsError as exc:
+        raise CliError(f"{exc}; pass --overwrite to replace it, or choose another --out") from None
+    written = summary["frames_written"]
+    dropped = sum(summary["frames"] - n for n in written)
+    note = f"; {dropped} frames dropped by the realism preset are not written" if dropped else ""
+    print(f"wrote {summary['frames']} frames x {summary['agents']} agents to {args.out}{note} "
           f"({summary['seconds']:.1f} s, {summary['agent_frames_per_s']:.0f} agent-frames/s)")
     return 0

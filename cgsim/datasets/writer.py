@@ -170,13 +170,16 @@ class DatasetWriter:
         if self._imu:
             imu = ImuSamples(np.concatenate([s.t for s in self._imu]), np.concatenate([s.accel for s in self._imu]),
                              np.concatenate([s.gyro for s in self._imu]) if self._imu_gyro else None)
-            self._atomic(r / "accelerometer.txt", lambda p: write_tum_accelerometer(p, imu, "accelerometer data (cgsim)"))
+            # three '#' lines, as TUM's own files have (tools that skip exactly three stay right)
+            self._atomic(r / "accelerometer.txt", lambda p: write_tum_accelerometer(
+                p, imu, f"accelerometer data (cgsim), m/s^2 in the IMU frame\nwritten by cgsim {cgsim.__version__}"))
             if imu.gyro is not None:
                 (r / "imu0").mkdir(exist_ok=True)
                 self._atomic(r / "imu0" / "data.csv", lambda p: write_euroc_imu(p, imu))
         if self._gt_t:
             self._atomic(r / "groundtruth.txt", lambda p: write_tum_trajectory(
-                p, np.asarray(self._gt_t), np.stack(self._gt_T), header="ground truth trajectory (cgsim), T_world_cam"))
+                p, np.asarray(self._gt_t), np.stack(self._gt_T),
+                header=f"ground truth trajectory (cgsim), T_world_cam\nwritten by cgsim {cgsim.__version__}"))
         self._atomic(r / "depth.txt", lambda p: write_tum_list(
             p, [x[0] for x in self._depth], [x[1] for x in self._depth], f"depth maps (uint16, {self._scale:g} per metre, 0 = unknown)\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))
         # rgb.txt last: its presence is what marks the folder as a complete recording.

@@ -10,10 +10,13 @@ from cgsim.sim.world import World, WorldConfig
 
 
 def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool = True,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, overwrite: bool = False) -> dict:
     """Write ``out_dir/agent_<i>/`` folders (layout in docs/datasets.md).
 
-    Returns a summary dict: agents, frames, seconds (wall clock), agent_frames_per_s.
+    A folder that already holds a recording raises FileExistsError before anything is
+    rendered, unless ``overwrite``. Returns a summary dict: agents, frames (rendered per
+    agent), frames_written (per agent: a realism preset's dropped frames are not written),
+    seconds (wall clock), agent_frames_per_s.
     """
     from tqdm import tqdm
 
@@ -21,6 +24,10 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
     from cgsim.datasets.writer import DatasetWriter, scene_depth_scale
 
     out_dir = Path(out_dir)
+    if not overwrite:
+        for spec in config.agents:
+            if (out_dir / spec.name / "rgb.txt").exists():
+                raise FileExistsError(f"{out_dir / spec.name} already holds a recording (rgb.txt)")
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with World(config) as world:
@@ -44,7 +51,7 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
             if world.realism is not None:
                 extra.update(world.realism.calibration(i))
             writers.append(DatasetWriter(out_dir / spec.name, world.intrinsics, world.T_cam_imu,
-                                         world.imus[i].noise, extra_calib=extra))
+                                         world.imus[i].noise, extra_calib=extra, overwrite=overwrite))
         bar = tqdm(total=world.n_frames * len(writers), desc="rendering", unit="frame", disable=not progress)
         try:
             for k in range(world.n_frames):
@@ -62,7 +69,8 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
             for w in writers:
                 w.close()
         n_frames = world.n_frames
+        written = [len(w) for w in writers]
     seconds = time.perf_counter() - t0
-    return {"agents": len(config.agents), "frames": n_frames, "seconds": seconds,
+    return {"agents": len(config.agents), "frames": n_frames, "frames_written": written, "seconds": seconds,
             "agent_frames_per_s": n_frames * len(config.agents) / max(seconds, 1e-9),
             "config": asdict(config)}

@@ -9,7 +9,9 @@ One ``vertex`` element, every property a little-endian float32, in this order::
 - ``f_dc_c = (rgb_c - 0.5) / C0`` with ``C0 = 0.28209479177387814`` (the degree-0 SH basis), so
   viewers that evaluate SH show our view-independent colour.
 - ``f_rest``: channel-major, like 3DGS's ``features_rest.transpose(1, 2).flatten(1)``:
-  ``f_rest_{c*K + k} = sh_rest[:, k, c]``.
+  ``f_rest_{c*K + k} = sh_rest[:, k, c]``. cgsim's maps have view-independent colour; files
+  get 45 zero ``f_rest`` columns (degree 3) anyway, because the reference loader asserts that
+  count for its default degree, and all-zero ``f_rest`` reads back as no ``sh_rest``.
 - ``opacity``: the logit; ``scale_i``: log standard deviation; ``rot_0..3``: quaternion w, x, y, z
   (cgsim's own order, so no conversion happens at this edge).
 
@@ -61,11 +63,20 @@ def attribute_names(k_rest: int) -> list[str]:
 
 # ---------------------------------------------------------------------------- writing
 
-def encode_ply(gmap: GaussianMap, binary: bool = True) -> bytes:
-    """The PLY file for ``gmap`` as bytes (binary little-endian float32, or ASCII with ``binary=False``)."""
+def encode_ply(gmap: GaussianMap, binary: bool = True, pad_sh_degree: int | None = None) -> bytes:
+    """The PLY file for ``gmap`` as bytes (binary little-endian float32, or ASCII with ``binary=False``).
+
+    pad_sh_degree: a map without ``sh_rest`` is written with the ``f_rest_*`` columns of this
+    SH degree, all zero (3: the 45 columns the reference loader expects by default). A map
+    with ``sh_rest`` is written as it is. None: write exactly what the map holds."""
     g = gmap.detach().to("cpu")
     n = len(g)
     k = 0 if g.sh_rest is None else int(g.sh_rest.shape[1])
+    if g.sh_rest is None and pad_sh_degree:
+        if not (isinstance(pad_sh_degree, int) and 0 < pad_sh_degree <= 4):
+            raise ValueError(f"encode_ply: pad_sh_degree must be an int in 1..4 or None, got {pad_sh_degree!r}")
+        k = (pad_sh_degree + 1) ** 2 - 1
+        g = GaussianMap(g.means, g.quats, g.log_scales, g.opacity_logits, g.colors, torch.zeros(n, k, 3))
     names = attribute_names(k)
     arr = np.empty(n, dtype=[(name, "<f4") for name in names])
     xyz = g.means.numpy()
@@ -98,11 +109,16 @@ def encode_ply(gmap: GaussianMap, binary: bool = True) -> bytes:
     return head + body.encode("ascii")
 
 
-def write_ply(gmap: GaussianMap, path: str | Path, binary: bool = True) -> None:
-    """Write ``gmap`` to ``path`` (parent directories are created)."""
+def write_ply(gmap: GaussianMap, path: str | Path, binary: bool = True, pad_sh_degree: int | None = 3) -> None:
+    """Write ``gmap`` to ``path`` (parent directories are created).
+
+    A map without view-dependent colour (cgsim's own) gets zero ``f_rest_0..44`` by default, so
+    the reference code's loader and viewers built for its default SH degree 3 open the file
+    unchanged; :func:`decode_ply` reads all-zero ``f_rest`` back as no ``sh_rest``. The price
+    is file size: 62 floats a Gaussian instead of 17."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(encode_ply(gmap, binary=binary))
+    path.write_bytes(encode_ply(gmap, binary=binary, pad_sh_degree=pad_sh_degree))
 
 
 # ---------------------------------------------------------------------------- reading
@@ -140,7 +156,8 @@ def decode_ply(data: bytes, name: str = "<bytes>") -> GaussianMap:
                                  f"got {len(rest_idx)} properties with indices {rest_idx[:4]}..{rest_idx[-1]}")
         k = len(rest_idx) // 3
         rest = np.stack([col(f"f_rest_{i}") for i in rest_idx], axis=1)
-        sh_rest = rest.reshape(n, 3, k).transpose(0, 2, 1).copy()
+        # all zero: no view-dependent colour (what write_ply pads a map without sh_rest with)
+        sh_rest = None if not np.any(rest) else rest.reshape(n, 3, k).transpose(0, 2, 1).copy()
 
     t = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
     return GaussianMap(t(means), t(quats), t(log_scales), t(opacity), t(colors),

@@ -98,3 +98,25 @@ def test_world_imu_cache_equals_per_window_synthesis():
                 np.testing.assert_array_equal(cached.t, direct.t - tr.t_start)
                 np.testing.assert_array_equal(cached.gyro, direct.gyro)
                 np.testing.assert_array_equal(cached.accel, direct.accel)
+
+
+def test_a_second_export_into_a_recording_is_refused_unless_overwrite(exported, tmp_path, capsys):
+    out, _ = exported
+    before = (out / "agent_0" / "rgb.txt").read_bytes()
+    with pytest.raises(FileExistsError, match="already holds a recording"):
+        export_dataset(CFG, out, progress=False)
+    rc = cli(["dataset", "--scene", "office", "--profile", "desk-sweep", "--out", str(out), "--seconds", "0.2",
+              "--width", "32", "--height", "24", "--quiet"])
+    assert rc == 2 and "--overwrite" in capsys.readouterr().err
+    assert (out / "agent_0" / "rgb.txt").read_bytes() == before  # nothing was touched
+    export_dataset(CFG, tmp_path, progress=False)
+    summary = export_dataset(CFG, tmp_path, progress=False, overwrite=True)
+    assert summary["frames_written"] == [6, 6]
+    assert (tmp_path / "agent_0" / "rgb.txt").read_bytes() == before
+
+
+def test_text_files_have_tums_three_header_lines(exported):
+    out, _ = exported
+    for f in ("rgb.txt", "depth.txt", "groundtruth.txt", "accelerometer.txt"):
+        lines = (out / "agent_0" / f).read_text().splitlines()
+        assert [ln.startswith("#") for ln in lines[:4]] == [True, True, True, False], f

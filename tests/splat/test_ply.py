@@ -179,3 +179,28 @@ def test_malformed_bodies(tmp_path):
     with pytest.raises(PlyFormatError, match="nothing.ply: cannot read"):
         read_ply(tmp_path / "nothing.ply")
     assert issubclass(PlyFormatError, ValueError)
+
+
+def test_files_carry_the_reference_loaders_degree_3_columns(tmp_path):
+    """The reference loader (graphdeco-inria GaussianModel.load_ply) asserts
+    len(f_rest_*) == 3 * (max_sh_degree + 1) ** 2 - 3 for its default degree 3: 45 columns,
+    in the order of ``attribute_names(15)``. A map without SH is padded with zeros on disk and
+    comes back without SH; one with SH keeps its own K."""
+    m = random_map(n=7)
+    m.to_ply(tmp_path / "a.ply")
+    blob = (tmp_path / "a.ply").read_bytes()
+    head = blob[:blob.index(b"end_header\n")].decode().splitlines()
+    names = [ln.split()[-1] for ln in head if ln.startswith("property")]
+    assert names == attribute_names(15) and len([n for n in names if n.startswith("f_rest_")]) == 3 * 4 ** 2 - 3
+    body = np.frombuffer(blob[blob.index(b"end_header\n") + 11:], dtype="<f4").reshape(7, len(names))
+    assert np.all(body[:, [names.index(f"f_rest_{i}") for i in range(45)]] == 0)
+    back = GaussianMap.from_ply(tmp_path / "a.ply")
+    assert back.sh_rest is None
+    assert_round_trip(m, back)
+    m3 = random_map(n=7, k_rest=3)
+    m3.to_ply(tmp_path / "b.ply")
+    assert GaussianMap.from_ply(tmp_path / "b.ply").sh_rest.shape == (7, 3, 3)
+    # the unpadded form stays available, and a bad degree is named
+    assert len(encode_ply(m)) < len(blob)
+    with pytest.raises(ValueError, match="pad_sh_degree"):
+        encode_ply(m, pad_sh_degree=7)
