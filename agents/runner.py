@@ -221,31 +221,49 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     rec_s = 0.0
     t_first = None
     latency: list[float] = []  # stream_rate: frame i's pose out minus frame i's due time
-    for i in range(n):
-        frame = seq.frame(i)
-        if stream_rate is not None:
-            t_first = frame.t if t_first is None else t_first
-            due = t0 + (frame.t - t_first) / stream_rate  # when a live camera would deliver it
-            wait = due - time.perf_counter()
-            if wait > 0:
-                time.sleep(wait)
-        gt = seq.ground_truth(i) if model.uses_ground_truth else None
-        T = agent.process(frame, gt)
-        if stream_rate is not None:
-            latency.append(time.perf_counter() - due)
-        r0 = time.perf_counter()
-        rec.frame(i, frame.t, T, frame.rgb, agent.records[-1].is_keyframe)
-        rec_s += time.perf_counter() - r0
-        if bar is not None:
-            bar.update(1)
-            if agent.records[-1].is_keyframe:
-                # the mapper's own counts: the agent's accessors would wait for a deferred insertion
-                bar.set_postfix(kf=len(agent.mapper.keyframes), gauss=len(agent.mapper.gmap), refresh=False)
-    agent.finish()
+    # A bad frame later in the folder, a failed model call or Ctrl-C must not lose the frames
+    # already tracked: the loop stops, the outputs below cover what was processed, and the
+    # cause is raised again at the end (SlamRunStopped, or the KeyboardInterrupt itself).
+    stop: BaseException | None = None
+    stopped_at: int | None = None
+    i = 0
+    try:
+        for i in range(n):
+            frame = seq.frame(i)
+            if stream_rate is not None:
+                t_first = frame.t if t_first is None else t_first
+                due = t0 + (frame.t - t_first) / stream_rate  # when a live camera would deliver it
+                wait = due - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+            gt = seq.ground_truth(i) if model.uses_ground_truth else None
+            T = agent.process(frame, gt)
+            if stream_rate is not None:
+                latency.append(time.perf_counter() - due)
+            r0 = time.perf_counter()
+            rec.frame(i, frame.t, T, frame.rgb, agent.records[-1].is_keyframe)
+            rec_s += time.perf_counter() - r0
+            if bar is not None:
+                bar.update(1)
+                if agent.records[-1].is_keyframe:
+                    # the mapper's own counts: the agent's accessors would wait for a deferred insertion
+                    bar.set_postfix(kf=len(agent.mapper.keyframes), gauss=len(agent.mapper.gmap), refresh=False)
+    except (Exception, KeyboardInterrupt) as exc:
+        stop, stopped_at = exc, i
+    try:
+        agent.finish()
+    except Exception as exc:  # a failed deferred insertion or mapping thread: keep what is tracked
+        if stop is None:
+            stop, stopped_at = exc, n
     elapsed = time.perf_counter() - t0
     cpu = time.process_time() - c0
     if bar is not None:
         bar.close()
+    if stop is not None:
+        n = len(agent.records)  # the frames whose poses exist
+        if n == 0:
+            raise SlamRunStopped(f"stopped at frame {stopped_at} of {dataset_dir}, before any frame was "
+                                 f"tracked: {_describe(stop)}") from stop
 
     t, T_est = agent.trajectory
     write_tum_trajectory(out / "trajectory.txt", t, T_est, header="cgsim SLAM estimate, T_world_cam, world = first camera")
@@ -264,6 +282,9 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     metrics["imu_scale"] = _imu_scale(seq, t, T_est)
     metrics.update({
         "frames": n,
+        # a run stopped early (a bad frame, an error, Ctrl-C): where, and why; the outputs
+        # cover the frames before it
+        "stopped": None if stop is None else {"at_frame": stopped_at, "reason": _describe(stop)},
         "keyframes": len(agent.keyframes),
         "gaussians": len(agent.gmap),
         "fps": n / elapsed if elapsed > 0 else float("nan"),
@@ -311,4 +332,18 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         metrics["plot_error"] = str(e)
     # align the estimate into the ground-truth world for the recording only
     rec.final(agent.gmap, T_est, None)
+    if isinstance(stop, KeyboardInterrupt):
+        raise stop
+    if stop is not None:
+        raise SlamRunStopped(f"stopped at frame {stopped_at} of {dataset_dir}: {_describe(stop)}; the {n} frames "
+                             f"before it are scored and written to {out} (trajectory.txt, map.ply, "
+                             "metrics.json)") from stop
     return metrics
+
+
+class SlamRunStopped(RuntimeError):
+    """A SLAM run that stopped before its last frame; its outputs cover the frames before."""
+
+
+def _describe(exc: BaseException) -> str:
+    return "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else (str(exc) or type(exc).__name__)

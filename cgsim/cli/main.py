@@ -69,6 +69,24 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"cgsim {args.command}: interrupted; partial outputs were kept", file=sys.stderr)
         return 130
+    except Exception as exc:
+        # Anything else still gets one line, not a traceback: cgsim's own errors (a missing
+        # model directory, a damaged server state, a run stopped at a bad frame) name what was
+        # wrong in their message; a built-in one (OSError: address in use, a directory where a
+        # file was expected) gets its type too. CGSIM_TRACEBACK=1 shows the traceback.
+        if os.environ.get("CGSIM_TRACEBACK"):
+            raise
+        print(f"cgsim {args.command}: error: {describe_error(exc)}", file=sys.stderr)
+        return 1
+
+
+def describe_error(exc: BaseException) -> str:
+    """One line for an exception: its message, prefixed by its type when that is a built-in one
+    (whose message alone, e.g. "[Errno 98] Address already in use", does not say what failed)."""
+    msg = str(exc) or "(no message)"
+    if type(exc).__module__ == "builtins" or type(exc).__module__.startswith(("socket", "zipfile", "json")):
+        return f"{type(exc).__name__}: {msg}"
+    return msg
 
 
 if __name__ == "__main__":

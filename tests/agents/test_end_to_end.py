@@ -389,3 +389,39 @@ def test_preemption_cuts_resumes_and_drops_schedules():
             assert st["dropped"] == 0 and st["schedules"] == 3 and st["completed"] == 3, st
             assert agent.mapper.stats.steps == 3 * n and agent.mapper.calls == [n, n, n]
         assert not agent._claim_event.is_set() and agent._claims == 0 and agent._worker is None
+
+
+def test_a_run_stopped_by_a_bad_frame_keeps_and_scores_the_frames_before_it(dataset, tmp_path, capsys):
+    """A damaged image half-way (or a model error, or Ctrl-C) used to leave only config.yaml:
+    now the frames tracked before it are written and scored, metrics.json says where and why
+    it stopped, and the CLI names the frame and the file in one line (exit status 1)."""
+    import shutil
+
+    from cgsim.cli.main import main as cli
+
+    bad = tmp_path / "bad"
+    shutil.copytree(dataset, bad)
+    victim = bad / "rgb" / "0.500000.png"
+    victim.write_bytes(b"")  # frame 5 of 8
+    out = tmp_path / "run"
+    rc = cli(["slam", "--dataset", str(bad), "--out", str(out), "--depth-model", "oracle", "--quiet",
+              "--config", str(_write_cfg(tmp_path))])
+    err = capsys.readouterr().err
+    assert rc == 1 and "stopped at frame 5" in err and "0.500000.png" in err and "5 frames" in err, err
+    assert "Traceback" not in err
+    t, T = read_tum_trajectory(out / "trajectory.txt")
+    np.testing.assert_allclose(t, 0.1 * np.arange(5), atol=1e-6)
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["frames"] == 5 and saved["stopped"]["at_frame"] == 5
+    assert "0.500000.png" in saved["stopped"]["reason"]
+    assert np.isfinite(saved["ate_rmse_m"]) and (out / "map.ply").is_file()
+    # a run that completes says so
+    ok = run_slam(dataset, tmp_path / "ok", SlamConfig.from_yaml(_write_cfg(tmp_path)), depth_model="oracle",
+                  progress=False, record=False)
+    assert ok["stopped"] is None and ok["frames"] == 8
+
+
+def _write_cfg(tmp_path):
+    p = tmp_path / "cfg.yaml"
+    p.write_text("mapping:\n  iterations_per_keyframe: 4\n")
+    return p
