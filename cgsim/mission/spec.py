@@ -30,12 +30,16 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 __all__ = ["MissionError", "CameraSpec", "StartSpec", "AgentMission", "NetworkSpec", "ModelsSpec",
            "CollabSpec", "MissionSpec", "load_mission", "parse_mission", "find_mission", "list_missions",
            "missions_dir", "mission_to_dict", "save_mission", "TINY"]
+
+#: What an agent's name may be: it becomes file and folder names in the run folder.
+_AGENT_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_-]{0,63}")
 
 
 class MissionError(ValueError):
@@ -358,6 +362,10 @@ def _agent(d, i: int, base_dir: Path | None) -> AgentMission:
     d = _mapping(d, path)
     _check_keys(d, AgentMission, path)
     name = _str(d.get("name", f"agent_{i}"), f"{path}.name")
+    if not _AGENT_NAME.fullmatch(name):
+        # the name becomes file and folder names in the run folder (agents/<name>/, gt/<name>.txt)
+        raise MissionError(f"{path}.name", f"must be a plain name of 1-64 letters, digits, '_' or '-' "
+                                           f"(it names files in the run folder), got {name!r}")
     tf = d.get("trajectory_file")
     profile = d.get("profile", None if tf is not None else "room-tour")
     if tf is not None and profile is not None:
