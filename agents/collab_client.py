@@ -473,7 +473,7 @@ def build_submap_message(agent_id: int, submap_id: int, intrinsics: CameraIntrin
 
 
 def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str | Path | None = None, *,
-                     config=None, depth_model: str = "simulated", encoder: str = "vlad",
+                     config=None, depth_model: str | None = None, encoder: str = "vlad",
                      match_threshold: float = DEFAULT_MATCH_THRESHOLD, max_frames: int | None = None, submap_id: int = 0,
                      upload_timeout_s: float = 120.0, progress: bool = False) -> dict:
     """One SLAM agent on a dataset folder, collaborating through ``client`` (this sends the Init,
@@ -492,7 +492,8 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
     from .config import SlamConfig
 
     cfg = config or SlamConfig()
-    cfg = cfg.replace(depth={"model": depth_model})
+    if depth_model is not None:  # None: the config's depth.model
+        cfg = cfg.replace(depth={"model": depth_model})
     seq = load_sequence(dataset_dir)
     model = depth_model_from_config(cfg.depth)
     agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, model)

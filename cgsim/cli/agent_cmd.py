@@ -15,7 +15,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--agent-id", type=int, default=1, help="node id 0..31 (default 1)")
     p.add_argument("--out", default=None, help="output folder (map.ply, collab.json, client_state.json)")
     p.add_argument("--config", help="YAML file overriding SLAM parameters (see docs/slam.md)")
-    p.add_argument("--depth-model", default="simulated")
+    p.add_argument("--depth-model", default=None, help="default: the config's depth.model (simulated)")
     p.add_argument("--encoder", default="vlad", help="keyframe encoder (cgsim.models.encoder)")
     p.add_argument("--match-threshold", type=float, default=0.2,
                    help="cosine similarity that densifies keyframes (the default encoder's operating point)")

@@ -9,9 +9,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dataset", required=True, help="a TUM-format folder (cgsim's agent_<i>/ or a real TUM sequence)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--config", help="YAML file overriding SLAM parameters (see docs/slam.md)")
-    p.add_argument("--depth-model", default="simulated",
-                   help="metric depth model: simulated (default), oracle, depth-pro, depth-anything-v2")
-    p.add_argument("--motion-prior", default="imu", choices=["imu", "constant-velocity"])
+    p.add_argument("--depth-model", default=None,
+                   help="metric depth model: simulated, oracle, depth-pro, depth-anything-v2 (default: the "
+                        "config's depth.model, simulated)")
+    p.add_argument("--motion-prior", default=None, choices=["imu", "constant-velocity"],
+                   help="default: the config's motion_prior.kind, imu")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
     p.add_argument("--stream-rate", type=float, default=None, metavar="R",
                    help="feed frames no faster than their timestamps, R times real time (1 = a live "

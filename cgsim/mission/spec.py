@@ -521,8 +521,31 @@ def _parse(d, src, base_dir) -> MissionSpec:
         collab=_collab(d.get("collab")), slam=slam, align=align,
         output=None if d.get("output") is None else _str(d["output"], "output"),
         record=_bool(d.get("record", True), "record"), source=src)
+    _check_models_not_overridden(spec)
     _check_overrides(spec)
     return spec
+
+
+def _check_models_not_overridden(spec: MissionSpec) -> None:
+    """models.* choose the depth model, motion prior and view aligner. The same keys under slam
+    or align would be replaced by them without a word, so a value there that disagrees is an
+    error (an equal one is what a resolved mission.yaml holds)."""
+    m = spec.models
+    checks = [("slam", ("depth", "model"), m.depth, "models.depth"),
+              ("slam", ("depth", "options"), dict(m.depth_options), "models.depth_options"),
+              ("slam", ("motion_prior", "kind"), m.motion_prior, "models.motion_prior"),
+              ("align", ("view_aligner",), m.view_alignment, "models.view_alignment"),
+              ("align", ("view_aligner_options",), dict(m.view_alignment_options), "models.view_alignment_options")]
+    for section, keys, chosen, where in checks:
+        v = getattr(spec, section)
+        for k in keys:
+            v = v.get(k, _MISSING) if isinstance(v, dict) else _MISSING
+        if v is not _MISSING and v != chosen:
+            raise MissionError(f"{section}.{'.'.join(keys)}", f"{v!r} disagrees with {where} = {chosen!r}; set it as "
+                                                              f"{where} (the models section chooses it)")
+
+
+_MISSING = object()
 
 
 def _check_overrides(spec: MissionSpec) -> None:

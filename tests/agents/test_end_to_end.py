@@ -425,3 +425,23 @@ def _write_cfg(tmp_path):
     p = tmp_path / "cfg.yaml"
     p.write_text("mapping:\n  iterations_per_keyframe: 4\n")
     return p
+
+
+def test_the_cli_keeps_the_configs_depth_model_and_motion_prior_unless_told(dataset, tmp_path, capsys):
+    """--depth-model / --motion-prior used to default to simulated / imu and so replaced what a
+    --config file chose, without a word."""
+    from cgsim.cli.main import main as cli
+
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("depth: {model: oracle}\nmotion_prior: {kind: constant_velocity}\n"
+                   "mapping: {iterations_per_keyframe: 2}\n")
+    base = ["slam", "--dataset", str(dataset), "--quiet", "--max-frames", "3", "--config", str(cfg)]
+    assert cli(base + ["--out", str(tmp_path / "a")]) == 0
+    m = json.loads((tmp_path / "a" / "metrics.json").read_text())
+    assert (m["depth_model"], m["motion_prior"]) == ("oracle", "constant_velocity")
+    assert cli(base + ["--out", str(tmp_path / "b"), "--depth-model", "simulated", "--motion-prior", "imu"]) == 0
+    m = json.loads((tmp_path / "b" / "metrics.json").read_text())
+    assert (m["depth_model"], m["motion_prior"]) == ("simulated", "imu")
+    cfg.write_text("depth: {model: nonsense}\n")
+    assert cli(base + ["--out", str(tmp_path / "c")]) == 2
+    assert "nonsense" in capsys.readouterr().err
