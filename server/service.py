@@ -103,7 +103,11 @@ def serve(args: argparse.Namespace) -> int:
 
             gm = GlobalMap(align)
         stage = GlobalMapStage(args.out or state / "global", gm)
-    udp = UdpEndpoint(bind=(args.host, args.port))
+    try:
+        udp = UdpEndpoint(bind=(args.host, args.port))
+    except (OSError, OverflowError) as exc:  # address in use, unknown host, no such interface
+        raise ValueError(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}"
+                         if isinstance(exc, OSError) else f"cannot listen on {args.host}:{args.port}: {exc}") from None
     clock = time.monotonic
     channel = udp
     if getattr(args, "impair", None):

@@ -33,6 +33,12 @@ def load_key_file(path: str | Path) -> bytes:
         key = bytes.fromhex(text.decode())
         what = "hex-encoded"
     else:
+        bad = [i for i, c in enumerate(text) if c not in hexdigits]
+        if len(text) >= 32 and all(32 < c < 127 for c in text) and len(bad) <= len(text) // 10:
+            # hex with a typo would be taken as a raw key that no correct peer shares
+            i = bad[0]
+            raise KeyFileError(f"key file {p}: looks like hex, but character {i + 1} is {chr(text[i])!r}; "
+                               "fix the typo (a raw key must not look like hex text)")
         key, what = data, "raw"
     if len(key) < MIN_KEY_BYTES:
         raise KeyFileError(f"key file {p}: {len(key)} {what} bytes; the mission key needs at least "
@@ -40,8 +46,19 @@ def load_key_file(path: str | Path) -> bytes:
     return key
 
 
+def udp_port(text: str) -> int:
+    """argparse type: a port number 0..65535."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
+    if not 0 <= v <= 65535:
+        raise argparse.ArgumentTypeError(f"a UDP port is 0..65535, got {v}")
+    return v
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--port", type=int, required=True, help="UDP port (0 picks a free one, printed on start)")
+    p.add_argument("--port", type=udp_port, required=True, help="UDP port (0 picks a free one, printed on start)")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
     p.add_argument("--key-file", required=True, help="mission key: hex text or raw bytes, >= 16 bytes")
     p.add_argument("--state-dir", required=True, help="folder for persisted state (restart resumes from it)")

@@ -22,6 +22,8 @@ from cgsim.types import CameraIntrinsics, ImuNoise
 from .errors import DatasetFormatError
 
 REQUIRED_KEYS = ("K", "T_cam_imu", "width", "height", "imu_noise")
+#: Largest image side a calibration may give (a typo'd width would otherwise allocate GiBs).
+MAX_IMAGE_SIDE = 16384
 IMU_NOISE_KEYS = tuple(f.name for f in fields(ImuNoise))
 #: Optional keys and the check applied to each: "pos" positive number, "num" any finite
 #: number, "str", "int". Keys not named here are kept without checks.
@@ -75,9 +77,19 @@ class Calibration:
                 fail(None, f"missing required key {k!r} (required: {', '.join(REQUIRED_KEYS)})")
         width = _int(d["width"], lambda m: fail("width", m), positive=True)
         height = _int(d["height"], lambda m: fail("height", m), positive=True)
+        for key, v in (("width", width), ("height", height)):
+            if v > MAX_IMAGE_SIDE:
+                fail(key, f"{v} pixels is more than any camera has (at most {MAX_IMAGE_SIDE})")
         K = _matrix(d["K"], 3, 3, lambda m: fail("K", m))
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             fail("K", f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+        # a field of view between ~0.01 and ~179.9 degrees across the image
+        for name, f, side in (("fx", K[0, 0], width), ("fy", K[1, 1], height)):
+            if not side / 1e4 < f < side * 1e4:
+                fail("K", f"{name}={f:g} is not a focal length for a {side}-pixel side (field of view "
+                          f"{np.degrees(2 * np.arctan(side / (2 * f))):.3g} deg)")
+        if not (-width <= K[0, 2] <= 2 * width and -height <= K[1, 2] <= 2 * height):
+            fail("K", f"principal point ({K[0, 2]:g}, {K[1, 2]:g}) is far outside the {width}x{height} image")
         if K[0, 1] != 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
             fail("K", "must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (no skew)")
         T = _matrix(d["T_cam_imu"], 4, 4, lambda m: fail("T_cam_imu", m))

@@ -20,7 +20,7 @@ from cgsim.geometry import se3_from_quat_trans
 from cgsim.types import ImuSamples
 
 from .errors import DatasetFormatError
-from .tum import QUAT_NORM_TOL, _stripped_data_lines, parse_float
+from .tum import INT64_NS_LIMIT, QUAT_NORM_TOL, _stripped_data_lines, parse_float
 
 #: The exact header line EuRoC writes (and we write) at the top of imu0/data.csv.
 EUROC_IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
@@ -36,9 +36,12 @@ def _parse_ns(path: Path, lineno: int, token: str) -> int:
     # EuRoC timestamps are integer nanoseconds; a float here means the file was written
     # in seconds by mistake, which would silently scale time by 1e9.
     try:
-        return int(token)
+        ns = int(token)
     except ValueError:
         raise DatasetFormatError(path, lineno, f"timestamp {token!r} is not an integer number of nanoseconds") from None
+    if not -INT64_NS_LIMIT < ns < INT64_NS_LIMIT:
+        raise DatasetFormatError(path, lineno, f"timestamp {token!r} ns does not fit in int64")
+    return ns
 
 
 def read_euroc_imu_ns(path: str | Path) -> tuple[ImuSamples, np.ndarray]:

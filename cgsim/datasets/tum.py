@@ -102,15 +102,22 @@ def parse_float(path: str | Path, lineno: int | None, token: str, what: str) -> 
 def parse_time_ns(path: str | Path, lineno: int | None, token: str) -> int:
     """Exact integer nanoseconds of a decimal seconds string (rounded half-even below 1 ns)."""
     ns = _plain_decimal_ns(token)
-    if ns is not None:
-        return ns
-    try:
-        d = Decimal(token)
-    except InvalidOperation:
-        raise DatasetFormatError(path, lineno, f"timestamp {token!r} is not a number") from None
-    if not d.is_finite():
-        raise DatasetFormatError(path, lineno, f"timestamp {token!r} is not finite")
-    return int((d * 1_000_000_000).to_integral_value())
+    if ns is None:
+        try:
+            d = Decimal(token)
+        except InvalidOperation:
+            raise DatasetFormatError(path, lineno, f"timestamp {token!r} is not a number") from None
+        if not d.is_finite():
+            raise DatasetFormatError(path, lineno, f"timestamp {token!r} is not finite")
+        ns = int((d * 1_000_000_000).to_integral_value())
+    if not -INT64_NS_LIMIT < ns < INT64_NS_LIMIT:
+        raise DatasetFormatError(path, lineno, f"timestamp {token!r} seconds is beyond the int64 nanosecond range "
+                                 "(292 years); TUM files hold seconds: is it in nanoseconds?")
+    return ns
+
+
+#: Timestamps are kept as int64 nanoseconds: |t| must stay below 2^63 ns (about 292 years).
+INT64_NS_LIMIT = 2 ** 63
 
 
 def _plain_decimal_ns(token: str) -> int | None:

@@ -7,6 +7,8 @@ The PettingZoo environment (:mod:`cgsim.env`) and the dataset exporter only read
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass, field, replace
 import numpy as np
 
@@ -32,6 +34,11 @@ class AgentSpec:
     imu_noise: bool = True
     """False gives this agent a noise- and bias-free IMU whatever WorldConfig.imu_noise says."""
 
+
+#: Limits a WorldConfig checks: more would fail deep inside MuJoCo, or run for ever.
+MAX_AGENTS = 32
+MAX_RENDER_SIDE = 4096
+MAX_DURATION_S = 86400.0
 
 @dataclass(frozen=True)
 class WorldConfig:
@@ -68,12 +75,23 @@ class WorldConfig:
         names = [a.name for a in self.agents]
         if len(set(names)) != len(names):
             raise ValueError(f"WorldConfig.agents: agent names must be unique, got {names}")
+        if len(self.agents) > MAX_AGENTS:
+            raise ValueError(f"WorldConfig.agents: at most {MAX_AGENTS} agents (the wire protocol's node ids), "
+                             f"got {len(self.agents)}")
         for key in ("width", "height"):
-            if getattr(self, key) < 4:
-                raise ValueError(f"WorldConfig.{key}: must be >= 4 pixels, got {getattr(self, key)}")
+            if not 4 <= getattr(self, key) <= MAX_RENDER_SIDE:
+                raise ValueError(f"WorldConfig.{key}: must be 4..{MAX_RENDER_SIDE} pixels (the offscreen "
+                                 f"framebuffer's limit), got {getattr(self, key)}")
         for key in ("duration_s", "fps", "imu_rate_hz", "fovy_deg"):
-            if not getattr(self, key) > 0:
-                raise ValueError(f"WorldConfig.{key}: must be > 0, got {getattr(self, key)}")
+            v = getattr(self, key)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"WorldConfig.{key}: must be a finite number > 0, got {v}")
+        if not self.fovy_deg < 180:
+            raise ValueError(f"WorldConfig.fovy_deg: a pinhole camera's field of view is below 180 degrees, "
+                             f"got {self.fovy_deg}")
+        if self.duration_s > MAX_DURATION_S:
+            raise ValueError(f"WorldConfig.duration_s: at most {MAX_DURATION_S:g} s (a day) of simulation, "
+                             f"got {self.duration_s:g}")
         if self.imu_rate_hz < self.fps:
             raise ValueError(f"WorldConfig.imu_rate_hz ({self.imu_rate_hz}) must be >= fps ({self.fps})")
         if self.preset is not None:

@@ -55,6 +55,7 @@ def test_write_needs_gyro(tmp_path):
     ("2.5,0,0,0,0,0,0", "not an integer number of nanoseconds"),
     ("1,0,0,0,0,0,0", "duplicate timestamp"),
     ("0,0,0,0,0,0,0", "decreasing timestamp"),
+    ("99999999999999999999999,0,0,0,0,0,0", "does not fit in int64"),
 ])
 def test_imu_errors_name_file_and_line(tmp_path, line, message):
     p = tmp_path / "data.csv"

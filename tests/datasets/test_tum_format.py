@@ -107,6 +107,11 @@ def test_list_errors(tmp_path):
     with pytest.raises(DatasetFormatError, match="not a number") as e:
         read_tum_list(p)
     assert e.value.line == 2
+    # a list written in nanoseconds instead of seconds (an easy mistake) is named, not an overflow
+    p.write_text("1.0 rgb/1.png\n1305031102175304000 rgb/2.png\n")
+    with pytest.raises(DatasetFormatError, match="is it in nanoseconds") as e:
+        read_tum_list(p)
+    assert e.value.line == 2
 
 
 def test_list_exact_nanoseconds(tmp_path):

@@ -107,6 +107,14 @@ def test_key_file_formats_and_errors(tmp_path):
     odd.write_text("0" * 33)
     with pytest.raises(KeyFileError, match="even number"):
         load_key_file(odd)
+    # hex with one typo would be a 65-byte raw key no peer shares: named instead
+    typo = tmp_path / "typo"
+    typo.write_text("0123456789abcdef" * 4 + "g\n")
+    with pytest.raises(KeyFileError, match="character 65 is 'g'"):
+        load_key_file(typo)
+    phrase = tmp_path / "phrase"  # a printable raw key that does not look like hex stays a raw key
+    phrase.write_text("correct horse battery staple, twice over")
+    assert load_key_file(phrase) == phrase.read_bytes()
 
 
 def test_service_main_reports_a_bad_key_file(tmp_path):
