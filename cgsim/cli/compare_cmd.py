@@ -27,7 +27,13 @@ def run(args: argparse.Namespace) -> int:
         name = Path(d).name
         while name in runs:
             name += "'"
-        runs[name] = json.loads(p.read_text())
+        try:
+            m = json.loads(p.read_text())
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise CliError(f"{p}: not readable JSON ({exc})") from None
+        if not isinstance(m, dict) or not isinstance(m.get("agents", {}), dict):
+            raise CliError(f"{p}: not a cgsim metrics.json (expected a mapping with an 'agents' mapping)")
+        runs[name] = m
     table = compare_table(runs)
     print(table)
     if args.out:

@@ -15,6 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-write", action="store_true", help="print only; leave metrics.json and report.md alone")
     p.add_argument("--no-report", action="store_true", help="do not rewrite report.md and the figures")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    p.add_argument("--force", action="store_true",
+                   help="write the scores even when a file they need is missing or damaged (default: refuse)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -28,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     d = Path(args.run_dir)
     if not (d / "run.json").is_file():
         raise CliError(f"{d}: not a run folder (no run.json)")
-    m = rescore_run(d, write=not args.no_write, report=not (args.no_write or args.no_report))
+    m = rescore_run(d, write=not args.no_write, report=not (args.no_write or args.no_report), force=args.force)
     if args.json:
         print(json.dumps(m, indent=1, default=str))
         return 0

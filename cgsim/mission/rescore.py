@@ -39,7 +39,20 @@ def load_run_facts(run_dir: str | Path) -> dict:
     p = Path(run_dir) / "run.json"
     if not p.is_file():
         raise FileNotFoundError(f"{p}: not a cgsim run folder (run.json missing)")
-    return json.loads(p.read_text())
+    try:
+        facts = json.loads(p.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{p}: not readable JSON ({exc})") from None
+    if not isinstance(facts, dict) or not isinstance(facts.get("agents"), dict) or not facts["agents"]:
+        raise ValueError(f"{p}: not a cgsim run.json (expected a mapping with a non-empty 'agents' mapping)")
+    for n, af in facts["agents"].items():
+        if not isinstance(af, dict) or not isinstance(af.get("camera"), dict):
+            raise ValueError(f"{p}: agents.{n} has no 'camera' mapping")
+    return facts
+
+
+class IncompleteRescore(ValueError):
+    """``cgsim eval`` could not score everything the old metrics.json scored; it is left alone."""
 
 
 def _nan() -> float:
@@ -125,6 +138,11 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     out["keyframes"] = int(len(tk))
     out["imu_scale"] = _imu_scale(d, t, T, cam)
     gt_file = run_dir / "gt" / f"{name}.txt"
+    missing = out.setdefault("not_scored", [])  # what could not be scored, and why (rescore_run reads it)
+    if not gt_file.is_file():
+        missing.append(f"gt/{name}.txt is missing: no ATE / RPE")
+    elif len(t) < 3:
+        missing.append(f"agents/{name}/trajectory.txt has {len(t)} poses: no ATE / RPE")
     if gt_file.is_file() and len(t) >= 3:
         tg, Tg = read_tum_trajectory(gt_file)
         ie, ig = _associate_exact(t, tg)
@@ -142,16 +160,31 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     for k in ("ate_rmse_m", "ate_rmse_sim3_m", "ate_rmse_origin_m"):
         out.setdefault(k, _nan())
     out.setdefault("rpe", {"trans_rmse_m": _nan(), "rot_rmse_deg": _nan(), "delta_frames": 1})
-    kz = np.load(d / "keyframes.npz")
+    kz = _load_npz(d / "keyframes.npz", ("rgb", "index"))
     rgb = kz["rgb"]
     gt_depth = None
     gz_path = run_dir / "gt" / f"{name}_keyframes.npz"
     if gz_path.is_file():
-        gz = np.load(gz_path)
+        gz = _load_npz(gz_path, ("index", "depth"))
         if len(gz["index"]) == len(kz["index"]) and np.array_equal(gz["index"], kz["index"]):
             gt_depth = gz["depth"]
+    if not (d / "map.ply").is_file():
+        missing.append(f"agents/{name}/map.ply is missing: no PSNR / SSIM / depth L1")
     out.update(_render_scores(d / "map.ply", Tk, rgb, gt_depth, cam))
+    if not missing:
+        del out["not_scored"]
     return out
+
+
+def _load_npz(path: Path, keys: tuple[str, ...]) -> dict:
+    """The arrays ``keys`` of an .npz, or a ValueError naming the file (truncated, foreign)."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in keys}
+    except FileNotFoundError:
+        raise
+    except Exception as exc:  # BadZipFile, EOFError, a missing key, a pickle refused
+        raise ValueError(f"{path}: unreadable ({type(exc).__name__}: {exc})") from None
 
 
 def _gaussian_count(path: Path) -> int:
@@ -362,6 +395,8 @@ def score_run(run_dir: str | Path) -> dict:
             m = score_agent(run_dir, n, af["camera"])
         except FileNotFoundError as exc:
             m = {"error": f"missing output: {exc}"}
+        except ValueError as exc:  # a damaged file (the message names it): the other agents still score
+            m = {"error": str(exc)}
         m["gaussians"] = _gaussian_count(run_dir / "agents" / n / "map.ply")
         for k in ("fps", "slam_seconds", "bytes_up", "bytes_down", "bytes_up_per_s", "bytes_down_per_s",
                   "encodings_sent", "remote_encodings", "dynamic_matches", "forced_keyframes", "submap_bytes",
@@ -386,24 +421,40 @@ def score_run(run_dir: str | Path) -> dict:
     return metrics
 
 
-def rescore_run(run_dir: str | Path, *, write: bool = True, report: bool = True) -> dict:
+def rescore_run(run_dir: str | Path, *, write: bool = True, report: bool = True, force: bool = False) -> dict:
     """Re-score a run folder (``cgsim eval``): the metrics from its files, the run's own
     wall-clock numbers kept from the old metrics.json; optionally rewrite metrics.json and
-    report.md."""
+    report.md. When a file the scores need is gone or damaged (an agent's ``not_scored`` or
+    ``error``), an existing metrics.json is not overwritten (IncompleteRescore) unless ``force``."""
     run_dir = Path(run_dir)
     metrics = score_run(run_dir)
     old_p = run_dir / "metrics.json"
+    old = {}
     if old_p.is_file():
         try:
             old = json.loads(old_p.read_text())
         except ValueError:
             old = {}
+        old = old if isinstance(old, dict) else {}
         for k in ("wall_seconds", "peak_rss_mib", "interrupted"):
             if k in old:
                 metrics[k] = old[k]
         if isinstance(old.get("timing"), dict):
             metrics["timing"] = {**old["timing"], **metrics.get("timing", {})}
     metrics["rescored"] = True
+    old_agents = old.get("agents") if isinstance(old.get("agents"), dict) else {}
+
+    def was_complete(n: str) -> bool:
+        o = old_agents.get(n)
+        return isinstance(o, dict) and not o.get("error") and not o.get("not_scored")
+
+    # what the old metrics.json scored and these files no longer can
+    problems = [f"{n}: {why}" for n, m in metrics["agents"].items() if was_complete(n)
+                for why in ([m["error"]] if "error" in m else []) + list(m.get("not_scored", []))]
+    if write and problems and not force:
+        # the files lost something the old scores came from: keep those, say what is missing
+        raise IncompleteRescore(f"{run_dir}: cannot score everything ({'; '.join(problems)}); metrics.json "
+                                "and report.md are left unchanged (--force writes the incomplete scores)")
     if write:
         old_p.write_text(json.dumps(metrics, indent=1, default=str))
         if report:

@@ -141,6 +141,40 @@ def test_eval_rescores_to_the_same_numbers(tiny_runs, tmp_path, capsys):
     assert after["global_ate_rmse_m"] == before["global_ate_rmse_m"] and after["rescored"] is True
 
 
+def test_eval_never_replaces_good_scores_with_missing_ones(tiny_runs, tmp_path, capsys):
+    """A run folder that lost a file keeps its metrics.json (the error names the file; --force
+    writes the incomplete scores); damaged or foreign files are one-line errors, not tracebacks."""
+    from cgsim.cli.main import main
+
+    src = tiny_runs[1].run_dir
+    d = tmp_path / "copy"
+    shutil.copytree(src, d, ignore=shutil.ignore_patterns("server_state"))
+    before = (d / "metrics.json").read_bytes()
+    (d / "gt" / "agent_0.txt").unlink()
+    assert main(["eval", str(d), "--no-report"]) == 2
+    err = capsys.readouterr().err
+    assert "gt/agent_0.txt is missing" in err and "left unchanged" in err, err
+    assert (d / "metrics.json").read_bytes() == before
+    assert main(["eval", str(d), "--no-report", "--force"]) == 0
+    m = json.loads((d / "metrics.json").read_text())
+    assert m["agents"]["agent_0"]["not_scored"] == ["gt/agent_0.txt is missing: no ATE / RPE"]
+    assert "not_scored" not in m["agents"]["agent_1"]
+    capsys.readouterr()
+    # a truncated keyframes.npz is named; a foreign run.json / metrics.json is refused
+    npz = d / "agents" / "agent_1" / "keyframes.npz"
+    npz.write_bytes(npz.read_bytes()[:100])
+    assert main(["eval", str(d), "--no-write", "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert "keyframes.npz: unreadable" in printed["agents"]["agent_1"]["error"], printed["agents"]["agent_1"]
+    for bad in ("[1, 2]", "{}", "{\"agents\": {\"a\": 3}}", "{trunc"):
+        (d / "run.json").write_text(bad)
+        assert main(["eval", str(d), "--no-write"]) == 2
+        assert "run.json" in capsys.readouterr().err, bad
+    (d / "metrics.json").write_text("[1]")
+    assert main(["compare", str(d), str(src)]) == 2
+    assert "not a cgsim metrics.json" in capsys.readouterr().err
+
+
 def test_compare_prints_side_by_side_with_deltas(tiny_runs, capsys):
     from cgsim.cli.main import main
 
