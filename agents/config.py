@@ -766,7 +766,48 @@ def from_dict(cls: type, d: dict, prefix: str = "") -> Any:
     return obj
 
 
+#: Fields that are fractions, probabilities or blend weights: [0, 1].
+_UNIT_INTERVAL = {
+    "TrackingConfig": ("opacity_threshold", "min_mask_fraction", "min_keyframe_template_fraction",
+                       "min_keyframe_template_overlap"),
+    "MappingConfig": ("init_opacity", "init_flat_ratio", "add_opacity_threshold", "prune_min_opacity",
+                      "coarse_fraction", "align_min_fraction", "align_gain"),
+    "KeyframeConfig": ("covisibility_threshold", "opacity_threshold", "min_map_coverage"),
+    "MotionPriorConfig": ("bias_gain", "velocity_smoothing", "velocity_smoothing_aligned"),
+}
+#: Counts that must be at least 1 (0 would divide by zero, loop for ever or do nothing silently).
+_AT_LEAST_ONE = {
+    "TrackingConfig": ("iterations", "early_stop_patience", "gn_levels", "gn_iterations", "gn_renders",
+                       "gn_min_width", "vignetting_lag_frames"),
+    "MappingConfig": ("densify_interval", "prune_interval", "max_steps", "init_stride", "max_gaussians",
+                      "coarse_min_width"),
+    "KeyframeConfig": ("covisibility_stride",),
+}
+
+
+def _check_numbers(obj: Any, prefix: str) -> None:
+    """Every number in a config section is finite and >= 0 (IMU biases excepted: they are
+    sequences); fractions are in [0, 1]; counts are >= 1. A negative learning rate or step count
+    ran without a word before and wrecked the run."""
+    cls = type(obj).__name__
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{prefix}{f.name}: must be a finite number >= 0, got {v!r}")
+        if f.name in _UNIT_INTERVAL.get(cls, ()) and v > 1:
+            raise ConfigError(f"{prefix}{f.name}: must be in [0, 1], got {v!r}")
+        if f.name in _AT_LEAST_ONE.get(cls, ()) and v < 1:
+            raise ConfigError(f"{prefix}{f.name}: must be >= 1, got {v!r}")
+
+
 def _validate(obj: Any, prefix: str) -> None:
+    _check_numbers(obj, prefix)
+    if isinstance(obj, MotionPriorConfig) and not obj.gravity_magnitude > 0:
+        raise ConfigError(f"{prefix}gravity_magnitude: must be > 0 (m/s^2), got {obj.gravity_magnitude!r}")
+    if isinstance(obj, MappingConfig) and not obj.depth_max_m > obj.depth_min_m:
+        raise ConfigError(f"{prefix}depth_max_m: must be above depth_min_m ({obj.depth_min_m}), got {obj.depth_max_m!r}")
     if isinstance(obj, KeyframeConfig):
         if obj.min_interval < 1 or obj.max_interval < obj.min_interval:
             raise ConfigError(f"{prefix}max_interval/min_interval: need 1 <= min_interval <= max_interval, "

@@ -29,6 +29,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.stream_rate is not None and not args.stream_rate > 0:
         raise CliError(f"--stream-rate: must be a positive number (1 = real time), got {args.stream_rate}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise CliError(f"--max-frames: must be >= 1, got {args.max_frames}")
     if not Path(args.dataset).is_dir():
         raise CliError(f"--dataset: not a folder: {args.dataset}")
     from agents.config import SlamConfig

@@ -1,3 +1,5 @@
+import re
+
 import pytest
 
 from agents.config import ConfigError, SlamConfig, load_config, save_config
@@ -49,3 +51,25 @@ def test_yaml_error_names_file(tmp_path):
     p.write_text("tracking:\n  nope: 1\n")
     with pytest.raises(ConfigError, match="bad.yaml.*tracking.nope"):
         load_config(p)
+
+
+@pytest.mark.parametrize("d, message", [
+    ({"tracking": {"iterations": -5}}, "tracking.iterations: must be a finite number >= 0"),
+    ({"mapping": {"lr_means": -1.0}}, "mapping.lr_means: must be a finite number >= 0"),
+    ({"tracking": {"gn_huber_delta": float("nan")}}, "tracking.gn_huber_delta"),
+    ({"motion_prior": {"velocity_smoothing": 7}}, "motion_prior.velocity_smoothing: must be in [0, 1]"),
+    ({"motion_prior": {"gravity_magnitude": 0.0}}, "motion_prior.gravity_magnitude: must be > 0"),
+    ({"tracking": {"gn_levels": 0}}, "tracking.gn_levels: must be >= 1"),
+    ({"mapping": {"depth_min_m": 5.0, "depth_max_m": 1.0}}, "mapping.depth_max_m: must be above"),
+    ({"torch_threads": -4}, "torch_threads"),
+    ({"tracking": {"gn_motion_prior_sigma_translation_m": -0.1}}, "gn_motion_prior_sigma_translation_m"),
+])
+def test_numbers_out_of_range_are_named(d, message):
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        SlamConfig.from_dict(d)
+
+
+def test_zero_mapping_steps_and_biases_below_zero_stay_allowed():
+    c = SlamConfig.from_dict({"mapping": {"iterations_per_keyframe": 0}, "torch_threads": 0,
+                              "motion_prior": {"bias_accel": [-0.05, 0.0, 0.02]}})
+    assert c.mapping.iterations_per_keyframe == 0 and c.motion_prior.bias_accel[0] == -0.05
