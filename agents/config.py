@@ -736,6 +736,7 @@ _CHOICES = {
     ("MappingConfig", "scale_anchor_statistic"): ("mean", "median"),
     ("MotionPriorConfig", "kind"): ("imu", "constant_velocity", "constant-velocity"),
     ("MotionPriorConfig", "gravity_init"): ("accel_mean", "tracked", "known"),
+    ("SlamConfig", "render_backend"): ("auto", "numba", "torch", "gsplat"),  # cgsim.splat.rasterize.BACKENDS
 }
 
 
@@ -860,6 +861,10 @@ def load_config(path: str | Path) -> SlamConfig:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
         raise ConfigError(f"{path}: not valid YAML ({e})") from e
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a text file ({e})") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{path}: is a folder, not a config file") from None
     try:
         return SlamConfig.from_dict(data)
     except ConfigError as e:

@@ -84,7 +84,7 @@ def config_from_args(args: argparse.Namespace):
                            imu_noise=None if args.no_noise else ImuNoise(), shake=not args.no_shake,
                            time_offset_s=args.time_offset, seed=args.seed, preset=args.preset)
     except (ValueError, KeyError) as exc:
-        raise CliError(str(exc)) from exc
+        raise CliError(exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc)) from exc
 
 
 def run(args: argparse.Namespace) -> int:

@@ -604,6 +604,8 @@ def load_mission(name_or_path: str | Path | dict, **overrides) -> MissionSpec:
             d = yaml.safe_load(path.read_text())
         except yaml.YAMLError as exc:
             raise MissionError("", f"not valid YAML: {exc}", str(path)) from None
+        except UnicodeDecodeError as exc:
+            raise MissionError("", f"not a text file ({exc})", str(path)) from None
         spec = parse_mission(d, path)
     return spec.with_(**overrides) if overrides else spec
 

@@ -269,7 +269,10 @@ def depth_model_from_config(depth) -> DepthEstimator:
     if depth.model in ("depth-pro", "depth-anything-v2"):
         kw.setdefault("path", depth.path)
         kw.setdefault("device", depth.device)
-    return get_depth_model(depth.model, **kw)
+    try:
+        return get_depth_model(depth.model, **kw)
+    except (ValueError, TypeError) as exc:  # say which config key it came from
+        raise ValueError(f"depth (model {depth.model!r}, options {sorted(depth.options)}): {exc}") from None
 
 
 def _oracle(**kw) -> OracleDepth:

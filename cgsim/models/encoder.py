@@ -125,7 +125,10 @@ def get_encoder(name: str = "vlad", **kw) -> KeyframeEncoder:
     """
     if name not in _REGISTRY:
         raise KeyError(f"unknown keyframe encoder {name!r}; known: {', '.join(encoder_names())}")
-    return _REGISTRY[name](**kw)
+    try:
+        return _REGISTRY[name](**kw)
+    except TypeError as exc:  # an option the encoder does not take
+        raise ValueError(f"keyframe encoder {name!r}: bad options {sorted(kw)} ({exc})") from None
 
 
 def _vlad(**kw):
