@@ -206,6 +206,14 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     seq = load_sequence(dataset_dir)
+    notes = list(seq.notes)  # what the loader assumed or found missing: said, and kept in metrics.json
+    if cfg.motion_prior.kind == "imu" and len(seq.imu) == 0:
+        notes.append("motion prior 'imu' without IMU samples: it predicts with constant velocity")
+    if len(seq) and not np.any(seq.gt_valid) and (Path(dataset_dir) / "groundtruth.txt").is_file():
+        notes.append("no frame has a ground-truth pose (check that groundtruth.txt and rgb.txt use the same "
+                     "clock and unit, seconds): the ATE is not computed")
+    for note in notes:
+        print(f"cgsim slam: note: {note}", file=sys.stderr)
     model = depth_model_from_config(cfg.depth)
     save_config(cfg, out / "config.yaml")
 
@@ -317,6 +325,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         if cfg.mapping.threaded else None,
         "mapping_steps": agent.mapper.stats.steps,
         "dataset": str(dataset_dir),
+        "dataset_notes": notes,
     })
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
     try:

@@ -445,3 +445,20 @@ def test_the_cli_keeps_the_configs_depth_model_and_motion_prior_unless_told(data
     cfg.write_text("depth: {model: nonsense}\n")
     assert cli(base + ["--out", str(tmp_path / "c")]) == 2
     assert "nonsense" in capsys.readouterr().err
+
+
+def test_what_the_loader_assumed_is_said_and_kept(dataset, tmp_path, capsys):
+    import shutil
+
+    from cgsim.cli.main import main as cli
+
+    d = tmp_path / "no_imu"
+    shutil.copytree(dataset, d)
+    shutil.rmtree(d / "imu0")
+    (d / "accelerometer.txt").unlink()
+    assert cli(["slam", "--dataset", str(d), "--out", str(tmp_path / "o"), "--quiet", "--max-frames", "3",
+                "--depth-model", "oracle", "--config", str(_write_cfg(tmp_path))]) == 0
+    err = capsys.readouterr().err
+    assert "note: no IMU data" in err and "predicts with constant velocity" in err, err
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert any("constant velocity" in n for n in m["dataset_notes"])
