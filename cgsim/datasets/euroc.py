@@ -67,7 +67,21 @@ def read_euroc_imu_ns(path: str | Path) -> tuple[ImuSamples, np.ndarray]:
         r = int(np.argmax(d <= 0)) + 1
         kind = "duplicate" if d[r - 1] == 0 else "decreasing"
         raise DatasetFormatError(path, lines[r], f"{kind} timestamp (previous sample is line {lines[r - 1]})")
+    gyro_bad = np.abs(v[:, 0:3]).max(axis=1, initial=0) > MAX_GYRO_RAD_S if len(v) else np.zeros(0, bool)
+    accel_bad = np.abs(v[:, 3:6]).max(axis=1, initial=0) > MAX_ACCEL_M_S2 if len(v) else np.zeros(0, bool)
+    if np.any(gyro_bad | accel_bad):
+        r = int(np.argmax(gyro_bad | accel_bad))
+        lines = [ln for ln, _ in _iter_csv(path)]
+        what = (f"angular rate {np.abs(v[r, 0:3]).max():g} rad/s (above {MAX_GYRO_RAD_S:g})" if gyro_bad[r] else
+                f"acceleration {np.abs(v[r, 3:6]).max():g} m/s^2 (above {MAX_ACCEL_M_S2:g})")
+        raise DatasetFormatError(path, lines[r], f"{what} is no IMU reading: wrong units or a corrupt line?")
     return ImuSamples(ns_arr.astype(np.float64) / 1e9, v[:, 3:6].copy(), v[:, 0:3].copy()), ns_arr
+
+
+#: Readings beyond these are not physical for a handheld device (a phone IMU saturates at about
+#: 35 rad/s and 160 m/s^2): a unit mistake (deg/s, mg) or a corrupt line, named instead of integrated.
+MAX_GYRO_RAD_S = 1.0e3
+MAX_ACCEL_M_S2 = 1.0e4
 
 
 def _read_euroc_imu_slow(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -89,6 +89,9 @@ class WorldConfig:
         if not self.fovy_deg < 180:
             raise ValueError(f"WorldConfig.fovy_deg: a pinhole camera's field of view is below 180 degrees, "
                              f"got {self.fovy_deg}")
+        if not (math.isfinite(self.time_offset_s) and abs(self.time_offset_s) <= 1.0):
+            raise ValueError(f"WorldConfig.time_offset_s: a camera-IMU time offset is at most 1 s (Kalibr's "
+                             f"are milliseconds), got {self.time_offset_s:g}")
         if self.duration_s > MAX_DURATION_S:
             raise ValueError(f"WorldConfig.duration_s: at most {MAX_DURATION_S:g} s (a day) of simulation, "
                              f"got {self.duration_s:g}")

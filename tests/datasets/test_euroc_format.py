@@ -56,6 +56,8 @@ def test_write_needs_gyro(tmp_path):
     ("1,0,0,0,0,0,0", "duplicate timestamp"),
     ("0,0,0,0,0,0,0", "decreasing timestamp"),
     ("99999999999999999999999,0,0,0,0,0,0", "does not fit in int64"),
+    ("2,0,0,0,1e308,0,0", "acceleration 1e\\+308 m/s\\^2"),
+    ("2,0,5000,0,0,0,9.8", "angular rate 5000 rad/s"),
 ])
 def test_imu_errors_name_file_and_line(tmp_path, line, message):
     p = tmp_path / "data.csv"
