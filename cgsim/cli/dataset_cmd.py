@@ -1,4 +1,4 @@
-"""``cgsim dataset``: render a multi-agent dataset as TUM RGB-D + EuRoC IMU folders."""
+"""``cgsim dataset``: render a multi-agent dataset, one TUM RGB-D folder per agent with an EuRoC view (mav0/)."""
 
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ import sys
 # name -> (module under cgsim.cli, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "scenes": ("scenes_cmd", "list the built-in scenes with size and description"),
-    "dataset": ("dataset_cmd", "render a multi-agent dataset (TUM RGB-D + EuRoC IMU folders)"),
+    "dataset": ("dataset_cmd", "render a multi-agent dataset (TUM RGB-D folders with an EuRoC view)"),
     "slam": ("slam_cmd", "run the single-agent SLAM on a TUM-format dataset folder"),
     "server": ("server_cmd", "run the collaboration server (UDP)"),
     "agent": ("agent_cmd", "run one SLAM agent on a dataset against a server"),

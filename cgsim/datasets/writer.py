@@ -182,6 +182,13 @@ class DatasetWriter:
                 header=f"ground truth trajectory (cgsim), T_world_cam\nwritten by cgsim {cgsim.__version__}"))
         self._atomic(r / "depth.txt", lambda p: write_tum_list(
             p, [x[0] for x in self._depth], [x[1] for x in self._depth], f"depth maps (uint16, {self._scale:g} per metre, 0 = unknown)\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))
+        # the EuRoC / ASL view (mav0/: hard links, no extra disk) for VIO code that reads EuRoC
+        from .euroc_view import write_euroc_view
+
+        write_euroc_view(r, self._calib, [(parse_time_ns("close", None, format_time(t)), name) for t, name in self._rgb],
+                         r / "imu0" / "data.csv" if (self._imu and self._imu_gyro) else None,
+                         (np.array([parse_time_ns("close", None, format_time(t)) for t in self._gt_t], dtype=np.int64),
+                          np.stack(self._gt_T)) if self._gt_t else None)
         # rgb.txt last: its presence is what marks the folder as a complete recording.
         self._atomic(r / "rgb.txt", lambda p: write_tum_list(
             p, [x[0] for x in self._rgb], [x[1] for x in self._rgb], f"color images\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))

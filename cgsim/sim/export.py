@@ -1,4 +1,4 @@
-"""Render a :class:`WorldConfig` to disk: one TUM RGB-D + EuRoC IMU folder per agent."""
+"""Render a :class:`WorldConfig` to disk: one TUM RGB-D folder per agent, with its EuRoC view (mav0/)."""
 
 from __future__ import annotations
 

@@ -120,3 +120,37 @@ def test_text_files_have_tums_three_header_lines(exported):
     for f in ("rgb.txt", "depth.txt", "groundtruth.txt", "accelerometer.txt"):
         lines = (out / "agent_0" / f).read_text().splitlines()
         assert [ln.startswith("#") for ln in lines[:4]] == [True, True, True, False], f
+
+
+def test_the_euroc_view_matches_the_tum_files(exported):
+    """mav0/ as EuRoC readers expect it: the same images (linked) under ns names, the IMU CSV,
+    sensor.yaml with T_BS = T_imu_cam, and the IMU body's ground-truth pose."""
+    import yaml
+
+    from cgsim.datasets import read_euroc_groundtruth, read_euroc_imu
+    from cgsim.geometry import se3_inverse
+
+    out, _ = exported
+    root = out / "agent_0"
+    seq = load_sequence(root)
+    mav0 = root / "mav0"
+    rows = [ln.split(",") for ln in (mav0 / "cam0" / "data.csv").read_text().splitlines()]
+    assert rows[0] == ["#timestamp [ns]", "filename"] and len(rows) - 1 == len(seq)
+    for (ns, name), t in zip(rows[1:], seq.timestamps):
+        assert int(ns) == round(t * 1e9) and name == f"{ns}.png"
+        img = mav0 / "cam0" / "data" / name
+        tum = root / f"rgb/{t:.6f}.png"
+        assert img.read_bytes() == tum.read_bytes() and img.stat().st_ino == tum.stat().st_ino  # a link
+    cam = yaml.safe_load((mav0 / "cam0" / "sensor.yaml").read_text())
+    assert cam["sensor_type"] == "camera" and cam["resolution"] == [seq.intrinsics.width, seq.intrinsics.height]
+    K = seq.intrinsics.K
+    assert cam["intrinsics"] == [K[0, 0], K[1, 1], K[0, 2], K[1, 2]] and cam["rate_hz"] == 10.0
+    T_BS = np.array(cam["T_BS"]["data"]).reshape(4, 4)
+    np.testing.assert_allclose(T_BS, se3_inverse(seq.T_cam_imu), atol=1e-12)
+    imu = yaml.safe_load((mav0 / "imu0" / "sensor.yaml").read_text())
+    assert imu["rate_hz"] == 200.0 and imu["gyroscope_noise_density"] == ImuNoise().gyro_noise_density
+    a, b = read_euroc_imu(mav0 / "imu0" / "data.csv"), read_euroc_imu(root / "imu0" / "data.csv")
+    np.testing.assert_array_equal(a.accel, b.accel)
+    gt = read_euroc_groundtruth(mav0 / "state_groundtruth_estimate0" / "data.csv")
+    np.testing.assert_allclose(gt.t, seq.timestamps, atol=1e-9)
+    np.testing.assert_allclose(gt.T_ref_imu @ se3_inverse(seq.T_cam_imu), seq.gt_poses, atol=1e-6)

@@ -1,0 +1,117 @@
+"""The EuRoC / ASL view of an agent folder: ``mav0/`` beside the TUM files.
+
+VIO code reads EuRoC sequences, not TUM RGB-D folders: ORB-SLAM3's ``*_euroc`` examples,
+OpenVINS and VINS-Fusion configs, Kalibr, evo's ``euroc`` format. Each expects::
+
+    mav0/cam0/data/<t_ns>.png             the images, named by their integer-nanosecond stamp
+    mav0/cam0/data.csv                    #timestamp [ns],filename
+    mav0/cam0/sensor.yaml                 T_BS (camera -> body), rate_hz, resolution,
+                                          camera_model, intrinsics [fu fv cu cv], distortion
+    mav0/imu0/data.csv                    the EuRoC IMU CSV (the agent folder's imu0/data.csv)
+    mav0/imu0/sensor.yaml                 T_BS, rate_hz and the four Kalibr noise densities
+    mav0/state_groundtruth_estimate0/data.csv
+                                          the body's (IMU's) pose: p_RS_R xyz, q_RS wxyz
+
+The body frame is the IMU's, as in EuRoC, so ``cam0`` ``T_BS`` is ``T_imu_cam`` (the inverse
+of calib.yaml's ``T_cam_imu``) and ``imu0`` ``T_BS`` is the identity. Images and the IMU CSV
+are hard links to the TUM-layout files (a copy where the file system has no links), so the
+view costs no disk space. Ground truth comes at the frames' stamps with pose columns only:
+EuRoC's velocity and bias columns would need the simulator's state, and every reader named
+above takes the 8 pose columns (so does :func:`cgsim.datasets.read_euroc_groundtruth`).
+Images stay 3-channel colour (EuRoC's are grey; OpenCV readers convert either).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from cgsim.geometry import rotmat_to_quat, se3_inverse
+
+from .calib import Calibration
+
+__all__ = ["write_euroc_view", "EUROC_CAM_HEADER", "EUROC_GT_HEADER"]
+
+EUROC_CAM_HEADER = "#timestamp [ns],filename"
+EUROC_GT_HEADER = ("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], "
+                   "q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []")
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    try:
+        os.link(src, dst)
+    except OSError:  # no hard links here (another device, a FAT stick): a copy
+        shutil.copyfile(src, dst)
+
+
+def _sensor_yaml(path: Path, fields: dict, T_BS: np.ndarray) -> None:
+    # EuRoC's own layout: T_BS as an OpenCV-style matrix mapping (cols, rows, data row-major)
+    d = {"sensor_type": fields.pop("sensor_type"), "comment": fields.pop("comment"),
+         "T_BS": {"cols": 4, "rows": 4, "data": [float(x) for x in np.asarray(T_BS, dtype=np.float64).reshape(-1)]}}
+    d.update(fields)
+    path.write_text("# written by cgsim (EuRoC / ASL sensor description)\n"
+                    + yaml.safe_dump(d, sort_keys=False, default_flow_style=None, width=1000))
+
+
+def _rate(stamps_ns: np.ndarray, given) -> float:
+    if given is not None:
+        return float(given)
+    d = np.diff(np.asarray(stamps_ns, dtype=np.int64))
+    return float(1e9 / np.median(d)) if len(d) else 0.0
+
+
+def write_euroc_view(root: str | Path, calib: Calibration, frames: list[tuple[int, str]],
+                     imu_csv: Path | None, gt: tuple[np.ndarray, np.ndarray] | None) -> Path:
+    """Write ``root/mav0`` (module docstring); returns its path. A previous view is replaced.
+
+    frames: (stamp ns, image path relative to ``root``) of every written frame; imu_csv: the
+    folder's EuRoC IMU file, or None (no gyroscope: no imu0); gt: (stamps ns [M], T_world_cam
+    [M, 4, 4]) or None.
+    """
+    root = Path(root)
+    mav0 = root / "mav0"
+    if mav0.exists():
+        shutil.rmtree(mav0)  # derived data: rebuilt whole, so an overwritten recording leaves no stale image
+    cam = mav0 / "cam0"
+    (cam / "data").mkdir(parents=True)
+    lines = [EUROC_CAM_HEADER]
+    for ns, rel in frames:
+        name = f"{int(ns)}.png"
+        _link_or_copy(root / rel, cam / "data" / name)
+        lines.append(f"{int(ns)},{name}")
+    (cam / "data.csv").write_text("\n".join(lines) + "\n")
+    intr = calib.intrinsics
+    extra = calib.extra
+    T_imu_cam = se3_inverse(calib.T_cam_imu)
+    _sensor_yaml(cam / "sensor.yaml", {
+        "sensor_type": "camera", "comment": "cgsim simulated camera (RGB, pinhole, no distortion)",
+        "rate_hz": _rate([f[0] for f in frames], extra.get("fps")),
+        "resolution": [int(intr.width), int(intr.height)], "camera_model": "pinhole",
+        "intrinsics": [float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy)],
+        "distortion_model": "radial-tangential", "distortion_coefficients": [0.0, 0.0, 0.0, 0.0]}, T_imu_cam)
+    if imu_csv is not None and Path(imu_csv).is_file():
+        (mav0 / "imu0").mkdir()
+        _link_or_copy(Path(imu_csv), mav0 / "imu0" / "data.csv")
+        n = calib.imu_noise
+        ns = np.loadtxt(imu_csv, dtype=np.int64, delimiter=",", comments="#", usecols=0, ndmin=1)
+        _sensor_yaml(mav0 / "imu0" / "sensor.yaml", {
+            "sensor_type": "imu", "comment": "cgsim simulated IMU (the body frame)",
+            "rate_hz": _rate(ns, extra.get("imu_rate_hz")),
+            "gyroscope_noise_density": float(n.gyro_noise_density),
+            "gyroscope_random_walk": float(n.gyro_random_walk),
+            "accelerometer_noise_density": float(n.accel_noise_density),
+            "accelerometer_random_walk": float(n.accel_random_walk)}, np.eye(4))
+    if gt is not None and len(gt[0]):
+        t_ns, T_wc = gt
+        T_wb = np.asarray(T_wc, dtype=np.float64) @ calib.T_cam_imu  # the body (IMU) in the world
+        q = rotmat_to_quat(T_wb[:, :3, :3])                           # w, x, y, z: EuRoC's order
+        q = q * np.where(q[:, :1] < 0, -1.0, 1.0)
+        rows = [EUROC_GT_HEADER] + [
+            f"{int(s)}," + ",".join(f"{v:.9f}" for v in (*T[:3, 3], *qi)) for s, T, qi in zip(t_ns, T_wb, q)]
+        (mav0 / "state_groundtruth_estimate0").mkdir()
+        (mav0 / "state_groundtruth_estimate0" / "data.csv").write_text("\n".join(rows) + "\n")
+    return mav0
