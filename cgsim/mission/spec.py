@@ -592,12 +592,13 @@ def find_mission(name_or_path: str | Path) -> Path:
 def load_mission(name_or_path: str | Path | dict, **overrides) -> MissionSpec:
     """Read and validate a mission (path, shipped name, or an already-parsed dict).
 
-    ``overrides``: top-level fields replaced after validation (e.g. ``seed=3``, ``output=...``).
+    ``overrides``: top-level fields that replace the file's before validation (e.g. ``seed=3``,
+    ``output=...``), so a bad override is named like a bad value in the file.
     """
     import yaml
 
     if isinstance(name_or_path, dict):
-        spec = parse_mission(name_or_path)
+        d, path = name_or_path, None
     else:
         path = find_mission(name_or_path)
         try:
@@ -606,8 +607,11 @@ def load_mission(name_or_path: str | Path | dict, **overrides) -> MissionSpec:
             raise MissionError("", f"not valid YAML: {exc}", str(path)) from None
         except UnicodeDecodeError as exc:
             raise MissionError("", f"not a text file ({exc})", str(path)) from None
-        spec = parse_mission(d, path)
-    return spec.with_(**overrides) if overrides else spec
+    if overrides and isinstance(d, dict):
+        # into the document before parsing, so an override is validated like the file's own value
+        # (a --duration of 0.1 s at 5 fps is "fewer than 3 frames", not a one-frame run)
+        d = {**d, **overrides}
+    return parse_mission(d, path) if path is not None else parse_mission(d)
 
 
 def _clean(v):
