@@ -771,7 +771,7 @@ def from_dict(cls: type, d: dict, prefix: str = "") -> Any:
 _UNIT_INTERVAL = {
     "TrackingConfig": ("opacity_threshold", "min_mask_fraction", "min_keyframe_template_fraction",
                        "min_keyframe_template_overlap"),
-    "MappingConfig": ("init_opacity", "init_flat_ratio", "add_opacity_threshold", "prune_min_opacity",
+    "MappingConfig": ("init_opacity", "add_opacity_threshold", "prune_min_opacity",
                       "coarse_fraction", "align_min_fraction", "align_gain"),
     "KeyframeConfig": ("covisibility_threshold", "opacity_threshold", "min_map_coverage"),
     "MotionPriorConfig": ("bias_gain", "velocity_smoothing", "velocity_smoothing_aligned"),
@@ -780,8 +780,7 @@ _UNIT_INTERVAL = {
 _AT_LEAST_ONE = {
     "TrackingConfig": ("iterations", "early_stop_patience", "gn_levels", "gn_iterations", "gn_renders",
                        "gn_min_width", "vignetting_lag_frames"),
-    "MappingConfig": ("densify_interval", "prune_interval", "max_steps", "init_stride", "max_gaussians",
-                      "coarse_min_width"),
+    "MappingConfig": ("init_stride", "max_gaussians", "coarse_min_width"),  # densify/prune_interval, max_steps: 0 = off
     "KeyframeConfig": ("covisibility_stride",),
 }
 
@@ -803,8 +802,15 @@ def _check_numbers(obj: Any, prefix: str) -> None:
             raise ConfigError(f"{prefix}{f.name}: must be >= 1, got {v!r}")
 
 
+#: The SLAM config's sections: from_dict also builds other configs (the server's AlignConfig,
+#: where a similarity threshold may be negative), which _check_numbers leaves to their own checks.
+_SLAM_SECTIONS = ("TrackingConfig", "MappingConfig", "KeyframeConfig", "DepthConfig", "MotionPriorConfig",
+                  "SlamConfig")
+
+
 def _validate(obj: Any, prefix: str) -> None:
-    _check_numbers(obj, prefix)
+    if type(obj).__name__ in _SLAM_SECTIONS:
+        _check_numbers(obj, prefix)
     if isinstance(obj, MotionPriorConfig) and not obj.gravity_magnitude > 0:
         raise ConfigError(f"{prefix}gravity_magnitude: must be > 0 (m/s^2), got {obj.gravity_magnitude!r}")
     if isinstance(obj, MappingConfig) and not obj.depth_max_m > obj.depth_min_m:

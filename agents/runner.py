@@ -234,7 +234,6 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     # cause is raised again at the end (SlamRunStopped, or the KeyboardInterrupt itself).
     stop: BaseException | None = None
     stopped_at: int | None = None
-    i = 0
     try:
         for i in range(n):
             frame = seq.frame(i)
@@ -257,12 +256,14 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
                     # the mapper's own counts: the agent's accessors would wait for a deferred insertion
                     bar.set_postfix(kf=len(agent.mapper.keyframes), gauss=len(agent.mapper.gmap), refresh=False)
     except (Exception, KeyboardInterrupt) as exc:
-        stop, stopped_at = exc, i
+        stop = exc
     try:
         agent.finish()
-    except Exception as exc:  # a failed deferred insertion or mapping thread: keep what is tracked
+    except (Exception, KeyboardInterrupt) as exc:  # a failed deferred insertion, or Ctrl-C while joining
         if stop is None:
-            stop, stopped_at = exc, n
+            stop = exc
+    if stop is not None:
+        stopped_at = len(agent.records)  # the first frame not in the outputs (frame i may be in: it failed late)
     elapsed = time.perf_counter() - t0
     cpu = time.process_time() - c0
     if bar is not None:
@@ -270,6 +271,8 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     if stop is not None:
         n = len(agent.records)  # the frames whose poses exist
         if n == 0:
+            if isinstance(stop, KeyboardInterrupt):
+                raise stop
             raise SlamRunStopped(f"stopped at frame {stopped_at} of {dataset_dir}, before any frame was "
                                  f"tracked: {_describe(stop)}") from stop
 
@@ -299,8 +302,9 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         # stream_rate runs: the pacing and whether the agent kept up with it (None: unpaced)
         # latency: a frame's pose out minus its due time (a frame that came while the agent was
         # busy waits for it); late: the pose came after the next frame was due
-        "stream": _stream_stats(latency, np.asarray(seq.timestamps[:n], dtype=np.float64), stream_rate)
-        if stream_rate is not None else None,
+        # (a run stopped inside a frame's processing has that frame's pose but not its latency)
+        "stream": _stream_stats(latency[:n], np.asarray(seq.timestamps[:min(n, len(latency))], dtype=np.float64),
+                                stream_rate) if stream_rate is not None else None,
         "seconds": elapsed,
         "cpu_seconds": cpu,
         "fps_cpu": n / cpu if cpu > 0 else float("nan"),

@@ -63,6 +63,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except (ValueError, KeyError, FileNotFoundError) as exc:
         # Library errors name the bad file/field; show them without a traceback.
+        if os.environ.get("CGSIM_TRACEBACK"):
+            raise
         msg = exc.args[0] if isinstance(exc, KeyError) and exc.args else exc
         print(f"cgsim {args.command}: error: {msg}", file=sys.stderr)
         return 2

@@ -65,12 +65,14 @@ def _rate(stamps_ns: np.ndarray, given) -> float:
 
 
 def write_euroc_view(root: str | Path, calib: Calibration, frames: list[tuple[int, str]],
-                     imu_csv: Path | None, gt: tuple[np.ndarray, np.ndarray] | None) -> Path:
+                     imu_csv: Path | None, gt: tuple[np.ndarray, np.ndarray] | None,
+                     imu_stamps_ns: np.ndarray | None = None) -> Path:
     """Write ``root/mav0`` (module docstring); returns its path. A previous view is replaced.
 
     frames: (stamp ns, image path relative to ``root``) of every written frame; imu_csv: the
     folder's EuRoC IMU file, or None (no gyroscope: no imu0); gt: (stamps ns [M], T_world_cam
-    [M, 4, 4]) or None.
+    [M, 4, 4]) or None; imu_stamps_ns: the IMU's stamps when the caller has them (for rate_hz
+    when calib.yaml does not say; else read from the file).
     """
     root = Path(root)
     mav0 = root / "mav0"
@@ -97,7 +99,8 @@ def write_euroc_view(root: str | Path, calib: Calibration, frames: list[tuple[in
         (mav0 / "imu0").mkdir()
         _link_or_copy(Path(imu_csv), mav0 / "imu0" / "data.csv")
         n = calib.imu_noise
-        ns = np.loadtxt(imu_csv, dtype=np.int64, delimiter=",", comments="#", usecols=0, ndmin=1)
+        ns = imu_stamps_ns if imu_stamps_ns is not None else \
+            np.loadtxt(imu_csv, dtype=np.int64, delimiter=",", comments="#", usecols=0, ndmin=1)
         _sensor_yaml(mav0 / "imu0" / "sensor.yaml", {
             "sensor_type": "imu", "comment": "cgsim simulated IMU (the body frame)",
             "rate_hz": _rate(ns, extra.get("imu_rate_hz")),

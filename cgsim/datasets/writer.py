@@ -8,6 +8,7 @@ so a folder either has a complete rgb.txt or none at all.
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -182,16 +183,22 @@ class DatasetWriter:
                 header=f"ground truth trajectory (cgsim), T_world_cam\nwritten by cgsim {cgsim.__version__}"))
         self._atomic(r / "depth.txt", lambda p: write_tum_list(
             p, [x[0] for x in self._depth], [x[1] for x in self._depth], f"depth maps (uint16, {self._scale:g} per metre, 0 = unknown)\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))
-        # the EuRoC / ASL view (mav0/: hard links, no extra disk) for VIO code that reads EuRoC
-        from .euroc_view import write_euroc_view
-
-        write_euroc_view(r, self._calib, [(parse_time_ns("close", None, format_time(t)), name) for t, name in self._rgb],
-                         r / "imu0" / "data.csv" if (self._imu and self._imu_gyro) else None,
-                         (np.array([parse_time_ns("close", None, format_time(t)) for t in self._gt_t], dtype=np.int64),
-                          np.stack(self._gt_T)) if self._gt_t else None)
-        # rgb.txt last: its presence is what marks the folder as a complete recording.
+        # rgb.txt last of the TUM files: its presence is what marks the folder as a complete recording.
         self._atomic(r / "rgb.txt", lambda p: write_tum_list(
             p, [x[0] for x in self._rgb], [x[1] for x in self._rgb], f"color images\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))
+        # the EuRoC / ASL view (mav0/: hard links, no extra disk) for VIO code that reads EuRoC; it is
+        # derived from the files above, so a failure here costs the view, never the recording
+        from .euroc_view import write_euroc_view
+
+        try:
+            write_euroc_view(r, self._calib, [(parse_time_ns("close", None, format_time(t)), name) for t, name in self._rgb],
+                             r / "imu0" / "data.csv" if (self._imu and self._imu_gyro) else None,
+                             (np.array([parse_time_ns("close", None, format_time(t)) for t in self._gt_t], dtype=np.int64),
+                              np.stack(self._gt_T)) if self._gt_t else None,
+                             imu_stamps_ns=np.round(np.concatenate([s.t for s in self._imu]) * 1e9).astype(np.int64)
+                             if self._imu else None)
+        except OSError as exc:
+            warnings.warn(f"{r / 'mav0'}: the EuRoC view was not written ({exc}); the TUM recording is complete")
 
     # ------------------------------------------------------------------ helpers
 

@@ -70,7 +70,8 @@ AGENT_COLUMNS = (
     ("down [KB]", lambda m: None if m.get("bytes_down") is None else m["bytes_down"] / 1000.0),
     ("up [KB/s]", lambda m: None if m.get("bytes_up_per_s") is None else m["bytes_up_per_s"] / 1000.0),
     # the scale the trajectory needs onto ground truth, and what the IMU alone makes of it
-    ("Sim3 scale", lambda m: m.get("sim3_scale")),
+    ("Sim3 scale", lambda m: f"{m['sim3_scale']:.3f}" if isinstance(m.get("sim3_scale"), float)
+     and math.isfinite(m["sim3_scale"]) else None),
     ("IMU scale", lambda m: _imu_scale_cell(m.get("imu_scale"))),
 )
 

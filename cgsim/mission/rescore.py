@@ -51,6 +51,10 @@ def load_run_facts(run_dir: str | Path) -> dict:
     return facts
 
 
+#: The per-agent scores cgsim eval must not replace by a missing value.
+_SCORES = ("ate_rmse_m", "ate_rmse_sim3_m", "ate_rmse_origin_m", "psnr_db", "ssim", "depth_l1")
+
+
 class IncompleteRescore(ValueError):
     """``cgsim eval`` could not score everything the old metrics.json scored; it is left alone."""
 
@@ -444,13 +448,20 @@ def rescore_run(run_dir: str | Path, *, write: bool = True, report: bool = True,
     metrics["rescored"] = True
     old_agents = old.get("agents") if isinstance(old.get("agents"), dict) else {}
 
-    def was_complete(n: str) -> bool:
-        o = old_agents.get(n)
-        return isinstance(o, dict) and not o.get("error") and not o.get("not_scored")
+    def finite(v) -> bool:
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
-    # what the old metrics.json scored and these files no longer can
-    problems = [f"{n}: {why}" for n, m in metrics["agents"].items() if was_complete(n)
-                for why in ([m["error"]] if "error" in m else []) + list(m.get("not_scored", []))]
+    # a score the old metrics.json had and these files can no longer give (older metrics.json
+    # files have no not_scored: comparing the numbers themselves holds for them too)
+    problems = []
+    for n, m in metrics["agents"].items():
+        o = old_agents.get(n) if isinstance(old_agents.get(n), dict) else {}
+        lost = [k for k in _SCORES if finite(o.get(k)) and not finite(m.get(k))]
+        if lost:
+            why = ([m["error"]] if "error" in m else []) + list(m.get("not_scored", []))
+            problems.append(f"{n}: {', '.join(lost)} lost" + (f" ({'; '.join(why)})" if why else ""))
+    if finite(old.get("global_ate_rmse_m")) and not finite(metrics.get("global_ate_rmse_m")):
+        problems.append("global_ate_rmse_m lost (global/ or gt/ files)")
     if write and problems and not force:
         # the files lost something the old scores came from: keep those, say what is missing
         raise IncompleteRescore(f"{run_dir}: cannot score everything ({'; '.join(problems)}); metrics.json "

@@ -540,6 +540,8 @@ def _check_models_not_overridden(spec: MissionSpec) -> None:
         v = getattr(spec, section)
         for k in keys:
             v = v.get(k, _MISSING) if isinstance(v, dict) else _MISSING
+        if isinstance(v, str) and isinstance(chosen, str):  # constant-velocity == constant_velocity
+            v, chosen = v.replace("-", "_"), chosen.replace("-", "_")
         if v is not _MISSING and v != chosen:
             raise MissionError(f"{section}.{'.'.join(keys)}", f"{v!r} disagrees with {where} = {chosen!r}; set it as "
                                                               f"{where} (the models section chooses it)")

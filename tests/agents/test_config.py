@@ -70,6 +70,14 @@ def test_numbers_out_of_range_are_named(d, message):
 
 
 def test_zero_mapping_steps_and_biases_below_zero_stay_allowed():
-    c = SlamConfig.from_dict({"mapping": {"iterations_per_keyframe": 0}, "torch_threads": 0,
+    # 0 = off for the densify / prune intervals and max_steps; init_flat_ratio >= 1 = isotropic
+    c = SlamConfig.from_dict({"mapping": {"iterations_per_keyframe": 0, "densify_interval": 0, "prune_interval": 0,
+                                          "max_steps": 0, "init_flat_ratio": 1.5}, "torch_threads": 0,
                               "motion_prior": {"bias_accel": [-0.05, 0.0, 0.02]}})
     assert c.mapping.iterations_per_keyframe == 0 and c.motion_prior.bias_accel[0] == -0.05
+    # the server's alignment config is built by the same from_dict, and a cosine threshold may be < 0
+    from agents.config import from_dict
+    from server.align_config import AlignConfig
+
+    a = from_dict(AlignConfig, {"candidates": {"min_similarity": -0.5}})
+    assert a.candidates.min_similarity == -0.5

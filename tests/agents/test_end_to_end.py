@@ -462,3 +462,27 @@ def test_what_the_loader_assumed_is_said_and_kept(dataset, tmp_path, capsys):
     assert "note: no IMU data" in err and "predicts with constant velocity" in err, err
     m = json.loads((tmp_path / "o" / "metrics.json").read_text())
     assert any("constant velocity" in n for n in m["dataset_notes"])
+
+
+def test_a_paced_run_stopped_after_a_frames_pose_keeps_that_frame_and_its_stream_stats(dataset, tmp_path,
+                                                                                        monkeypatch):
+    """A failure after frame 3's pose exists (here in the recorder) keeps frame 3 in the outputs,
+    says the run stopped before frame 4, and the stream statistics cover the frames they can."""
+    import agents.runner as runner
+
+    real = runner._Recorder.frame
+
+    def failing(self, i, *a, **k):
+        if i == 3:
+            raise OSError("disk full (simulated)")
+        return real(self, i, *a, **k)
+
+    monkeypatch.setattr(runner._Recorder, "frame", failing)
+    with pytest.raises(runner.SlamRunStopped, match="stopped at frame 4.*disk full"):
+        run_slam(dataset, tmp_path / "o", SlamConfig.from_yaml(_write_cfg(tmp_path)), depth_model="oracle",
+                 progress=False, stream_rate=50.0)
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert m["frames"] == 4 and m["stopped"] == {"at_frame": 4, "reason": "disk full (simulated)"}
+    assert m["stream"]["rate"] == 50.0 and np.isfinite(m["stream"]["latency_median_s"])
+    t, _ = read_tum_trajectory(tmp_path / "o" / "trajectory.txt")
+    assert len(t) == 4
