@@ -10,7 +10,6 @@ recording.rrd (rerun 0.41: images, camera poses, trajectory, map points).
 
 from __future__ import annotations
 
-import json
 import math
 import resource
 import sys
@@ -18,6 +17,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from cgsim import jsonio
 
 from .agent import SlamAgent
 from .config import SlamConfig, save_config
@@ -331,7 +332,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "dataset": str(dataset_dir),
         "dataset_notes": notes,
     })
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=2, default=float))
+    (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))
     try:
         from cgsim.eval import plot_trajectories_topview
         from cgsim.eval import align_trajectory

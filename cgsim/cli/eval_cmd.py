@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
+
+    from cgsim import jsonio
     from pathlib import Path
 
     from cgsim.cli.main import CliError
@@ -32,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
         raise CliError(f"{d}: not a run folder (no run.json)")
     m = rescore_run(d, write=not args.no_write, report=not (args.no_write or args.no_report), force=args.force)
     if args.json:
-        print(json.dumps(m, indent=1, default=str))
+        print(jsonio.dumps(m, indent=1))
         return 0
     g = m.get("global_ate_rmse_m")
     print(f"{d}: mission {m.get('mission')} ({m.get('mode')}), global ATE "

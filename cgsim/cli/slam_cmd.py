@@ -23,6 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import json
+
+    from cgsim import jsonio
     from pathlib import Path
 
     from cgsim.cli.main import CliError
@@ -41,6 +43,6 @@ def run(args: argparse.Namespace) -> int:
                        motion_prior=args.motion_prior, progress=not args.quiet, max_frames=args.max_frames,
                        stream_rate=args.stream_rate)
     keys = ["frames", "keyframes", "ate_rmse_m", "ate_rmse_sim3_m", "psnr_db", "ssim", "fps", "peak_rss_mib"]
-    print(json.dumps({k: metrics.get(k) for k in keys}, indent=2))
+    print(jsonio.dumps({k: metrics.get(k) for k in keys}, indent=2))
     print(f"outputs in {args.out}")
     return 0

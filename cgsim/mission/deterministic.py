@@ -24,7 +24,6 @@ module level; cgsim.mission is the composition root).
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import resource
 import signal
@@ -35,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cgsim import jsonio
 from cgsim.mission.spec import MissionSpec, save_mission
 
 log = logging.getLogger(__name__)
@@ -663,7 +663,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
     facts["peak_rss_mib"] = peak_rss_mib()
     facts["bandwidth_csv"] = "bandwidth.csv"
     facts["wall_seconds_before_scoring"] = time.perf_counter() - t_wall
-    (run_dir / "run.json").write_text(json.dumps(facts, indent=1, default=_json_default))
+    (run_dir / "run.json").write_text(jsonio.dumps(facts, indent=1))
     return finish_run(run_dir, t_wall, report=report, record=spec.record if record is None else record,
                       interrupted=interrupted)
 
@@ -702,7 +702,7 @@ def finish_run(run_dir: Path, t_wall: float, *, report: bool = True, record: boo
     metrics["wall_seconds"] = time.perf_counter() - t_wall
     metrics["peak_rss_mib"] = max(float(metrics.get("peak_rss_mib") or 0.0), peak_rss_mib())
     metrics["interrupted"] = bool(interrupted or metrics.get("interrupted", False))
-    (run_dir / "metrics.json").write_text(json.dumps(metrics, indent=1, default=_json_default))
+    (run_dir / "metrics.json").write_text(jsonio.dumps(metrics, indent=1))
     if report and rep is not None:
         # the report quotes wall_seconds: rewrite it with the final numbers (cheap: figures are kept)
         from cgsim.mission.report import write_report
@@ -725,12 +725,3 @@ def _link_dict(lc) -> dict:
     return {k: v for k, v in asdict(lc).items() if k in ("loss", "burst_p", "burst_r", "burst_loss", "latency_s",
                                                           "jitter_s", "bandwidth_bps", "up")}
 
-
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    return str(o)

@@ -47,6 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cgsim import jsonio
 from cgsim.mission.spec import MissionSpec, load_mission, save_mission
 
 __all__ = ["run_distributed", "export_mission_datasets", "agent_main"]
@@ -263,7 +264,7 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
     facts["timing"] = timings
     facts["merge_complete"] = bool(merged_all)
     facts["peak_rss_mib"] = max(peak_rss_mib(), peak_rss_mib(children=True))
-    (run_dir / "run.json").write_text(json.dumps(facts, indent=1, default=str))
+    (run_dir / "run.json").write_text(jsonio.dumps(facts, indent=1))
     res = finish_run(run_dir, t_wall, report=report, record=spec.record if record is None else record,
                      interrupted=interrupted)
     return res
@@ -447,7 +448,7 @@ def agent_main(argv: list[str] | None = None) -> int:
                       "view_alignment": "geometric (server.service default)", "motion_prior": cfg.motion_prior.kind,
                       "tracking": cfg.tracking.method, "rasterizer": cfg.render_backend},
            "bandwidth": bw}
-    (run_dir / "agents" / args.agent / "agent_run.json").write_text(json.dumps(out, indent=1, default=str))
+    (run_dir / "agents" / args.agent / "agent_run.json").write_text(jsonio.dumps(out, indent=1))
     return 0 if uploaded else (130 if interrupted else 1)
 
 

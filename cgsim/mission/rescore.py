@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cgsim import jsonio
+
 __all__ = ["score_run", "score_agent", "score_global", "load_run_facts", "WALL_CLOCK_KEYS", "strip_wall_clock"]
 
 WALL_CLOCK_KEYS = frozenset({"wall_seconds", "fps", "slam_seconds", "encode_seconds", "seconds", "timing",
@@ -467,7 +469,7 @@ def rescore_run(run_dir: str | Path, *, write: bool = True, report: bool = True,
         raise IncompleteRescore(f"{run_dir}: cannot score everything ({'; '.join(problems)}); metrics.json "
                                 "and report.md are left unchanged (--force writes the incomplete scores)")
     if write:
-        old_p.write_text(json.dumps(metrics, indent=1, default=str))
+        old_p.write_text(jsonio.dumps(metrics, indent=1))
         if report:
             from cgsim.mission.report import write_report
 

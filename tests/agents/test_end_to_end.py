@@ -80,8 +80,12 @@ def test_run_slam_writes_everything(dataset, tmp_path):
     seq = load_sequence(dataset)
     direct = imu_scale_check(t, T, seq.imu, seq.T_cam_imu).to_dict()
     assert saved["imu_scale"].keys() == direct.keys()
-    for k, v in direct.items():
-        np.testing.assert_allclose(saved["imu_scale"][k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+    for k, v in direct.items():  # strict JSON: a NaN field is null in the file
+        if isinstance(v, float) and not np.isfinite(v):
+            assert saved["imu_scale"][k] is None, k
+        else:
+            np.testing.assert_allclose(saved["imu_scale"][k], v, rtol=1e-6, atol=1e-9, err_msg=k)
+    assert "NaN" not in (out / "metrics.json").read_text()
     assert direct["windows"] == 1 and direct["frames"] == 8  # 0.7 s of frames: one 1 s window
 
 
