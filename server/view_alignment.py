@@ -82,7 +82,21 @@ def make_view_aligner(name: str = "geometric", **options) -> ViewAligner:
     """Instantiate a registered aligner; unknown name -> ValueError listing the known ones."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown view aligner {name!r}; registered: {available_view_aligners()}")
+    check_view_aligner_options(name, options)
     return _REGISTRY[name](**options)
+
+
+def check_view_aligner_options(name: str, options: dict) -> None:
+    """ValueError naming the options ``name``'s constructor does not take (a mission is checked
+    when it is read, not when the server's merge first builds the aligner)."""
+    import inspect
+
+    cls = _REGISTRY[name]
+    try:
+        inspect.signature(cls).bind(**options)
+    except TypeError as exc:
+        raise ValueError(f"view aligner {name!r}: bad options {sorted(options)} ({exc}); it takes "
+                         f"{', '.join(p for p in inspect.signature(cls).parameters)}") from None
 
 
 def _check_inputs(images, intrinsics, depths):

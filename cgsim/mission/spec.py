@@ -437,12 +437,20 @@ def _models(d) -> ModelsSpec:
         known_va = [va]
     if va not in known_va:
         raise MissionError("models.view_alignment", f"unknown view aligner {va!r}; known: {', '.join(known_va)}")
+    va_opts = dict(_mapping(d.get("view_alignment_options"), "models.view_alignment_options"))
+    try:
+        from server.view_alignment import check_view_aligner_options
+
+        check_view_aligner_options(va, va_opts)
+    except ImportError:  # pragma: no cover - the server package is part of this repository
+        pass
+    except ValueError as exc:
+        raise MissionError("models.view_alignment_options", str(exc)) from None
     mp = _str(d.get("motion_prior", m.motion_prior), "models.motion_prior").replace("-", "_")
     if mp not in ("imu", "constant_velocity"):
         raise MissionError("models.motion_prior", f"unknown motion prior {mp!r}; known: imu, constant_velocity")
     return ModelsSpec(depth, dict(_mapping(d.get("depth_options"), "models.depth_options")), enc,
-                      dict(_mapping(d.get("encoder_options"), "models.encoder_options")), va,
-                      dict(_mapping(d.get("view_alignment_options"), "models.view_alignment_options")), mp)
+                      dict(_mapping(d.get("encoder_options"), "models.encoder_options")), va, va_opts, mp)
 
 
 def _collab(d) -> CollabSpec:
