@@ -86,8 +86,18 @@ class DatasetWriter:
             Calibration(intrinsics, np.asarray(T_cam_imu, dtype=np.float64), imu_noise, extra).to_dict(),
             source="DatasetWriter calibration")
         self._scale = self._calib.depth_scale
-        if (self.root / "rgb.txt").exists() and not overwrite:
-            raise FileExistsError(f"{self.root / 'rgb.txt'} exists; pass overwrite=True to replace the recording")
+        if (self.root / "rgb.txt").exists():
+            if not overwrite:
+                raise FileExistsError(f"{self.root / 'rgb.txt'} exists; pass overwrite=True to replace the recording")
+            # replace means replace: no image or IMU file of the old recording stays behind
+            # (a longer old run would leave PNGs that no index names)
+            import shutil
+
+            for sub in ("rgb", "depth", "imu0", "mav0"):
+                if (self.root / sub).is_dir():
+                    shutil.rmtree(self.root / sub)
+            for name in ("rgb.txt", "depth.txt", "groundtruth.txt", "accelerometer.txt"):
+                (self.root / name).unlink(missing_ok=True)
         (self.root / "rgb").mkdir(parents=True, exist_ok=True)
         (self.root / "depth").mkdir(exist_ok=True)
         self._rgb: list[tuple[float, str]] = []

@@ -110,9 +110,12 @@ def test_a_second_export_into_a_recording_is_refused_unless_overwrite(exported, 
     assert rc == 2 and "--overwrite" in capsys.readouterr().err
     assert (out / "agent_0" / "rgb.txt").read_bytes() == before  # nothing was touched
     export_dataset(CFG, tmp_path, progress=False)
+    stale = tmp_path / "agent_0" / "rgb" / "99.000000.png"  # as a longer earlier recording would leave
+    stale.write_bytes(b"old")
     summary = export_dataset(CFG, tmp_path, progress=False, overwrite=True)
     assert summary["frames_written"] == [6, 6]
     assert (tmp_path / "agent_0" / "rgb.txt").read_bytes() == before
+    assert not stale.exists() and len(list((tmp_path / "agent_0" / "rgb").iterdir())) == 6
 
 
 def test_text_files_have_tums_three_header_lines(exported):
