@@ -9,6 +9,7 @@ processes over UDP on 127.0.0.1 on the wall clock (docs/missions.md).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -30,6 +31,22 @@ def overrides(args) -> dict:
     if getattr(args, "duration", None) is not None:
         kw["duration_s"] = float(args.duration)
     return kw
+
+
+def _say_if_replacing(run_dir: Path) -> None:
+    """A run folder that already holds a run is replaced (re-running a mission into its own folder
+    is the usual case); say so, naming what was there, so it is never a surprise."""
+    import json
+    import sys
+
+    facts = run_dir / "run.json"
+    if facts.is_file():
+        try:
+            old = json.loads(facts.read_text())
+            what = f"mission {old.get('mission')!r}, seed {old.get('seed')}" if isinstance(old, dict) else "a run"
+        except ValueError:
+            what = "a run"
+        print(f"cgsim run: note: replacing {what} in {run_dir}", file=sys.stderr)
 
 
 def print_result(result) -> None:
@@ -65,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
             print(n)
         return 0
     spec = load_mission(args.mission, **overrides(args))
+    # the folder run_mission / run_distributed will write (their defaults)
+    _say_if_replacing(Path(args.out or spec.output or f"runs/{spec.name}{'-distributed' if args.distributed else ''}"))
     record = False if args.no_record else None
     if args.distributed:
         from cgsim.mission.distributed import run_distributed
