@@ -417,7 +417,7 @@ def _network(d, agent_names: list[str]) -> NetworkSpec:
 
 def _models(d) -> ModelsSpec:
     from cgsim.models.depth import depth_model_names
-    from cgsim.models.encoder import encoder_names
+    from cgsim.models.encoder import encoder_names, encoder_options
 
     d = _mapping(d, "models")
     _check_keys(d, ModelsSpec, "models")
@@ -428,6 +428,11 @@ def _models(d) -> ModelsSpec:
     enc = _str(d.get("encoder", m.encoder), "models.encoder")
     if enc not in encoder_names():
         raise MissionError("models.encoder", f"unknown encoder {enc!r}; known: {', '.join(encoder_names())}")
+    enc_opts = dict(_mapping(d.get("encoder_options"), "models.encoder_options"))
+    takes = encoder_options(enc)
+    if takes is not None and set(enc_opts) - takes:
+        raise MissionError("models.encoder_options", f"encoder {enc!r} takes no option(s) "
+                                                     f"{sorted(set(enc_opts) - takes)}; it takes {', '.join(sorted(takes))}")
     va = _str(d.get("view_alignment", m.view_alignment), "models.view_alignment")
     try:
         from server.view_alignment import available_view_aligners
@@ -450,7 +455,7 @@ def _models(d) -> ModelsSpec:
     if mp not in ("imu", "constant_velocity"):
         raise MissionError("models.motion_prior", f"unknown motion prior {mp!r}; known: imu, constant_velocity")
     return ModelsSpec(depth, dict(_mapping(d.get("depth_options"), "models.depth_options")), enc,
-                      dict(_mapping(d.get("encoder_options"), "models.encoder_options")), va, va_opts, mp)
+                      enc_opts, va, va_opts, mp)
 
 
 def _collab(d) -> CollabSpec:

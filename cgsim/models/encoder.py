@@ -38,6 +38,7 @@ __all__ = [
     "encoding_from_bytes",
     "register_encoder",
     "encoder_names",
+    "encoder_options",
     "get_encoder",
 ]
 
@@ -120,8 +121,8 @@ def get_encoder(name: str = "vlad", **kw) -> KeyframeEncoder:
 
     ``vlad``: ``path`` (artifact .npz; default the shipped one). ``netvlad``: ``path``
     (local state-dict file, required), ``device`` ("cpu"), ``num_clusters`` (64),
-    ``pca_dim`` (None = read from the file), ``max_side`` (640). Both ignore ``device`` /
-    accept it, so one config shape fits all.
+    ``max_side`` (640); the WPCA size is read from the file. Both accept ``device`` (vlad
+    ignores it), so one config shape fits all. :func:`encoder_options` lists what each takes.
     """
     if name not in _REGISTRY:
         raise KeyError(f"unknown keyframe encoder {name!r}; known: {', '.join(encoder_names())}")
@@ -142,6 +143,36 @@ def _netvlad(**kw):
     from .encoder_netvlad import NetVladEncoder
 
     return NetVladEncoder(**kw)
+
+
+def _vlad_options() -> set[str]:
+    import inspect
+
+    from .encoder_vlad import VladEncoder
+
+    return set(inspect.signature(VladEncoder).parameters) | {"device"}
+
+
+def _netvlad_options() -> set[str]:
+    import inspect
+
+    from .encoder_netvlad import NetVladEncoder
+
+    return set(inspect.signature(NetVladEncoder).parameters)
+
+
+_vlad.options = _vlad_options        # what encoder_options() reports for the built-in encoders
+_netvlad.options = _netvlad_options
+
+
+def encoder_options(name: str) -> set[str] | None:
+    """The option names encoder ``name`` takes, or None when its factory does not say (a
+    user-registered factory). A mission checks its ``models.encoder_options`` with it when it
+    is read, so a typo fails there rather than when the agents start."""
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown keyframe encoder {name!r}; known: {', '.join(encoder_names())}")
+    opts = getattr(_REGISTRY[name], "options", None)
+    return None if opts is None else set(opts())
 
 
 register_encoder("vlad", _vlad)

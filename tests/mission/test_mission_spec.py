@@ -34,6 +34,7 @@ def bad(**changes):
     (bad(slam={"motion_prior": {"kind": "constant_velocity"}}), "slam.motion_prior.kind: 'constant_velocity' disagrees"),
     (bad(align={"view_aligner": "vggt"}), "align.view_aligner: 'vggt' disagrees"),
     (bad(models={"view_alignment_options": {"bogus": 1}}), "models.view_alignment_options: view aligner 'geometric': bad options"),
+    (bad(models={"encoder_options": {"bogus": 1}}), "models.encoder_options: encoder 'vlad' takes no option(s) ['bogus']"),
     (bad(agents=[{"profile": "square", "start": {"x": 1}}]), "agents[0].start: needs x and y"),
     (bad(network={"default": {"loss": 1.5}}), "network.default.loss: expected a probability"),
     (bad(network={"links": {"agent_9": {"loss": 0.1}}}), "network.links.agent_9: unknown agent 'agent_9'"),
