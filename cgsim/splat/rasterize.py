@@ -240,7 +240,8 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
             [N, 4]`` (w, x, y, z, any norm), ``log_scales [N, 3]`` (ln m),
             ``opacity_logits [N]`` and ``colors [N, 3]`` (RGB, used as is).
         T_world_cam: [4, 4] camera->world (OpenCV camera), numpy or torch.
-        K: [3, 3] pinhole intrinsics in pixels (pixel centres at integer coordinates).
+        K: [3, 3] pinhole intrinsics in pixels (pixel centres at integer coordinates), or a
+            CameraIntrinsics (its .K).
         width, height: image size in pixels.
         backend: "auto" | "numba" | "torch" | "gsplat".
         background: RGB [3] composited as ``C + T_final * bg``; None means black.
@@ -263,6 +264,8 @@ def render(gmap: Any, T_world_cam, K, width: int, height: int, *, backend: str =
         ValueError: bad shapes, NaN/inf in any input (the message names the field),
             unknown backend, or non-positive image size.
     """
+    if hasattr(K, "K") and hasattr(K, "width"):  # a CameraIntrinsics: its matrix
+        K = K.K
     if backend not in BACKENDS:
         raise ValueError(f"render: backend must be one of {BACKENDS}, got {backend!r}")
     if depth_mode not in ("expected", "planar"):

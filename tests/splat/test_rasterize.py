@@ -276,6 +276,15 @@ def test_bad_camera_inputs_raise_naming_field():
         render(scene, np.eye(4), K32, 32, 24, backend="opengl")
 
 
+def test_camera_intrinsics_render_as_their_matrix():
+    from cgsim.types import CameraIntrinsics
+
+    scene = random_scene(10, torch.float32)
+    intr = CameraIntrinsics.from_K(K32, 32, 24)
+    a, b = render(scene, np.eye(4), K32, 32, 24), render(scene, np.eye(4), intr, 32, 24)
+    assert torch.equal(a.color, b.color) and torch.equal(a.depth, b.depth)
+
+
 def test_gsplat_backend_skips_cleanly_without_cuda():
     scene = random_scene(10, torch.float32)
     assert render(scene, np.eye(4), K32, 32, 24, backend="auto").backend == (
