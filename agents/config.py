@@ -774,13 +774,14 @@ _UNIT_INTERVAL = {
     "MappingConfig": ("init_opacity", "add_opacity_threshold", "prune_min_opacity",
                       "coarse_fraction", "align_min_fraction", "align_gain"),
     "KeyframeConfig": ("covisibility_threshold", "opacity_threshold", "min_map_coverage"),
-    "MotionPriorConfig": ("bias_gain", "velocity_smoothing", "velocity_smoothing_aligned"),
+    "MotionPriorConfig": ("bias_gain", "velocity_smoothing", "velocity_smoothing_aligned", "tilt_correction_gain"),
 }
 #: Counts that must be at least 1 (0 would divide by zero, loop for ever or do nothing silently).
 _AT_LEAST_ONE = {
-    "TrackingConfig": ("iterations", "early_stop_patience", "gn_levels", "gn_iterations", "gn_renders",
+    "TrackingConfig": ("downscale", "iterations", "early_stop_patience", "gn_levels", "gn_iterations", "gn_renders",
                        "gn_min_width", "vignetting_lag_frames"),
-    "MappingConfig": ("init_stride", "max_gaussians", "coarse_min_width"),  # densify/prune_interval, max_steps: 0 = off
+    "MappingConfig": ("window_size", "coarse_factor", "init_stride", "max_gaussians", "coarse_min_width",
+                      "scale_anchor_min_keyframes"),  # densify/prune_interval, max_steps: 0 = off
     "KeyframeConfig": ("covisibility_stride",),
 }
 
@@ -809,53 +810,32 @@ _SLAM_SECTIONS = ("TrackingConfig", "MappingConfig", "KeyframeConfig", "DepthCon
 
 
 def _validate(obj: Any, prefix: str) -> None:
+    # every number: finite, >= 0, fractions in [0, 1], counts >= 1 (_check_numbers); below, what
+    # one section needs beyond that
     if type(obj).__name__ in _SLAM_SECTIONS:
         _check_numbers(obj, prefix)
-    if isinstance(obj, MotionPriorConfig) and not obj.gravity_magnitude > 0:
-        raise ConfigError(f"{prefix}gravity_magnitude: must be > 0 (m/s^2), got {obj.gravity_magnitude!r}")
-    if isinstance(obj, MappingConfig) and not obj.depth_max_m > obj.depth_min_m:
-        raise ConfigError(f"{prefix}depth_max_m: must be above depth_min_m ({obj.depth_min_m}), got {obj.depth_max_m!r}")
     if isinstance(obj, KeyframeConfig):
         if obj.min_interval < 1 or obj.max_interval < obj.min_interval:
             raise ConfigError(f"{prefix}max_interval/min_interval: need 1 <= min_interval <= max_interval, "
                               f"got s={obj.min_interval}, k={obj.max_interval}")
     if isinstance(obj, MappingConfig):
-        if obj.window_size < 1:
-            raise ConfigError(f"{prefix}window_size: must be >= 1, got {obj.window_size}")
+        if not obj.depth_max_m > obj.depth_min_m:
+            raise ConfigError(f"{prefix}depth_max_m: must be above depth_min_m ({obj.depth_min_m}), "
+                              f"got {obj.depth_max_m!r}")
         if obj.threaded_preempt and not obj.threaded:
             raise ConfigError(f"{prefix}threaded_preempt: needs {prefix}threaded: true (it preempts the "
                               "mapping thread)")
         if obj.deferred_insertion and not obj.threaded:
             raise ConfigError(f"{prefix}deferred_insertion: needs {prefix}threaded: true (the insertion "
                               "runs beside tracking, against the published map snapshot)")
-        if obj.coarse_factor < 1:
-            raise ConfigError(f"{prefix}coarse_factor: must be >= 1, got {obj.coarse_factor}")
-        for name in ("lambda_color", "lambda_ssim", "lambda_depth", "lambda_depth_metric", "lambda_gravity"):
-            v = getattr(obj, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"{prefix}{name}: must be a finite number >= 0, got {v!r}")
-        if obj.scale_anchor_min_keyframes < 1:
-            raise ConfigError(f"{prefix}scale_anchor_min_keyframes: must be >= 1, got {obj.scale_anchor_min_keyframes}")
         if not (math.isfinite(obj.scale_anchor_gain) and 0.0 < obj.scale_anchor_gain <= 1.0):
             raise ConfigError(f"{prefix}scale_anchor_gain: must be in (0, 1], got {obj.scale_anchor_gain!r}")
     if isinstance(obj, MotionPriorConfig):
+        if not obj.gravity_magnitude > 0:
+            raise ConfigError(f"{prefix}gravity_magnitude: must be > 0 (m/s^2), got {obj.gravity_magnitude!r}")
         if not (math.isfinite(obj.gravity_window_s) and obj.gravity_window_s >= 0.5):
             raise ConfigError(f"{prefix}gravity_window_s: must be a finite number >= 0.5 (seconds), "
                               f"got {obj.gravity_window_s!r}")
-        if not (math.isfinite(obj.tilt_correction_gain) and 0.0 <= obj.tilt_correction_gain <= 1.0):
-            raise ConfigError(f"{prefix}tilt_correction_gain: must be in [0, 1], got {obj.tilt_correction_gain!r}")
-    if isinstance(obj, TrackingConfig):
-        for name in ("gn_prior_sigma_translation_m", "gn_prior_sigma_rotation_rad",
-                     "gn_motion_prior_sigma_translation_m", "gn_motion_prior_sigma_rotation_rad"):
-            v = getattr(obj, name)
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(f"{prefix}{name}: must be a finite number >= 0 (0 disables the term), got {v!r}")
-        if obj.downscale < 1:
-            raise ConfigError(f"{prefix}downscale: must be >= 1, got {obj.downscale}")
-        for name in ("min_keyframe_template_fraction", "min_keyframe_template_overlap"):
-            f = getattr(obj, name)
-            if not (math.isfinite(f) and 0.0 <= f <= 1.0):
-                raise ConfigError(f"{prefix}{name}: must be in [0, 1], got {f!r}")
 
 
 def load_config(path: str | Path) -> SlamConfig:

@@ -81,3 +81,11 @@ def test_zero_mapping_steps_and_biases_below_zero_stay_allowed():
 
     a = from_dict(AlignConfig, {"candidates": {"min_similarity": -0.5}})
     assert a.candidates.min_similarity == -0.5
+
+
+def test_render_backend_choices_are_the_rasterizers_backends():
+    # the config keeps its own tuple so that reading a config does not import the rasterizer
+    from agents.config import _CHOICES
+    from cgsim.splat.rasterize import BACKENDS
+
+    assert _CHOICES[("SlamConfig", "render_backend")] == BACKENDS
