@@ -234,7 +234,6 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     # already tracked: the loop stops, the outputs below cover what was processed, and the
     # cause is raised again at the end (SlamRunStopped, or the KeyboardInterrupt itself).
     stop: BaseException | None = None
-    stopped_at: int | None = None
     try:
         for i in range(n):
             frame = seq.frame(i)
@@ -263,18 +262,18 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     except (Exception, KeyboardInterrupt) as exc:  # a failed deferred insertion, or Ctrl-C while joining
         if stop is None:
             stop = exc
-    if stop is not None:
-        stopped_at = len(agent.records)  # the first frame not in the outputs (frame i may be in: it failed late)
     elapsed = time.perf_counter() - t0
     cpu = time.process_time() - c0
     if bar is not None:
         bar.close()
     if stop is not None:
-        n = len(agent.records)  # the frames whose poses exist
+        # the frames whose poses exist; frame n is the first not in the outputs (the frame that
+        # failed is in them when it failed after its pose, e.g. in the recorder)
+        n = len(agent.records)
         if n == 0:
             if isinstance(stop, KeyboardInterrupt):
                 raise stop
-            raise SlamRunStopped(f"stopped at frame {stopped_at} of {dataset_dir}, before any frame was "
+            raise SlamRunStopped(f"stopped at frame 0 of {dataset_dir}, before any frame was "
                                  f"tracked: {_describe(stop)}") from stop
 
     t, T_est = agent.trajectory
@@ -296,7 +295,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "frames": n,
         # a run stopped early (a bad frame, an error, Ctrl-C): where, and why; the outputs
         # cover the frames before it
-        "stopped": None if stop is None else {"at_frame": stopped_at, "reason": _describe(stop)},
+        "stopped": None if stop is None else {"at_frame": n, "reason": _describe(stop)},
         "keyframes": len(agent.keyframes),
         "gaussians": len(agent.gmap),
         "fps": n / elapsed if elapsed > 0 else float("nan"),
@@ -304,8 +303,8 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         # latency: a frame's pose out minus its due time (a frame that came while the agent was
         # busy waits for it); late: the pose came after the next frame was due
         # (a run stopped inside a frame's processing has that frame's pose but not its latency)
-        "stream": _stream_stats(latency[:n], np.asarray(seq.timestamps[:min(n, len(latency))], dtype=np.float64),
-                                stream_rate) if stream_rate is not None else None,
+        "stream": _stream_stats(latency, np.asarray(seq.timestamps[:len(latency)], dtype=np.float64), stream_rate)
+        if stream_rate is not None else None,
         "seconds": elapsed,
         "cpu_seconds": cpu,
         "fps_cpu": n / cpu if cpu > 0 else float("nan"),
@@ -349,7 +348,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     if isinstance(stop, KeyboardInterrupt):
         raise stop
     if stop is not None:
-        raise SlamRunStopped(f"stopped at frame {stopped_at} of {dataset_dir}: {_describe(stop)}; the {n} frames "
+        raise SlamRunStopped(f"stopped at frame {n} of {dataset_dir}: {_describe(stop)}; the {n} frames "
                              f"before it are scored and written to {out} (trajectory.txt, map.ply, "
                              "metrics.json)") from stop
     return metrics
