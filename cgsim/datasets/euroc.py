@@ -27,6 +27,12 @@ EUROC_IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_R
                     "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
 
 
+#: Readings beyond these are not physical for a handheld device (a phone IMU saturates at about
+#: 35 rad/s and 160 m/s^2): a unit mistake (deg/s, mg) or a corrupt line, named instead of integrated.
+MAX_GYRO_RAD_S = 1.0e3
+MAX_ACCEL_M_S2 = 1.0e4
+
+
 def _iter_csv(path: Path):
     for lineno, line in _stripped_data_lines(path):
         yield lineno, [s.strip() for s in line.split(",")]
@@ -76,12 +82,6 @@ def read_euroc_imu_ns(path: str | Path) -> tuple[ImuSamples, np.ndarray]:
                 f"acceleration {np.abs(v[r, 3:6]).max():g} m/s^2 (above {MAX_ACCEL_M_S2:g})")
         raise DatasetFormatError(path, lines[r], f"{what} is no IMU reading: wrong units or a corrupt line?")
     return ImuSamples(ns_arr.astype(np.float64) / 1e9, v[:, 3:6].copy(), v[:, 0:3].copy()), ns_arr
-
-
-#: Readings beyond these are not physical for a handheld device (a phone IMU saturates at about
-#: 35 rad/s and 160 m/s^2): a unit mistake (deg/s, mg) or a corrupt line, named instead of integrated.
-MAX_GYRO_RAD_S = 1.0e3
-MAX_ACCEL_M_S2 = 1.0e4
 
 
 def _read_euroc_imu_slow(path: Path) -> tuple[np.ndarray, np.ndarray]:

@@ -65,14 +65,12 @@ def _rate(stamps_ns: np.ndarray, given) -> float:
 
 
 def write_euroc_view(root: str | Path, calib: Calibration, frames: list[tuple[int, str]],
-                     imu_csv: Path | None, gt: tuple[np.ndarray, np.ndarray] | None,
-                     imu_stamps_ns: np.ndarray | None = None) -> Path:
+                     imu: tuple[Path, np.ndarray] | None, gt: tuple[np.ndarray, np.ndarray] | None) -> Path:
     """Write ``root/mav0`` (module docstring); returns its path. A previous view is replaced.
 
-    frames: (stamp ns, image path relative to ``root``) of every written frame; imu_csv: the
-    folder's EuRoC IMU file, or None (no gyroscope: no imu0); gt: (stamps ns [M], T_world_cam
-    [M, 4, 4]) or None; imu_stamps_ns: the IMU's stamps when the caller has them (for rate_hz
-    when calib.yaml does not say; else read from the file).
+    frames: (stamp ns, image path relative to ``root``) of every written frame; imu: (the
+    folder's EuRoC IMU file, its stamps in ns, for rate_hz when calib.yaml does not give it),
+    or None (no gyroscope: no imu0); gt: (stamps ns [M], T_world_cam [M, 4, 4]) or None.
     """
     root = Path(root)
     mav0 = root / "mav0"
@@ -95,12 +93,11 @@ def write_euroc_view(root: str | Path, calib: Calibration, frames: list[tuple[in
         "resolution": [int(intr.width), int(intr.height)], "camera_model": "pinhole",
         "intrinsics": [float(intr.fx), float(intr.fy), float(intr.cx), float(intr.cy)],
         "distortion_model": "radial-tangential", "distortion_coefficients": [0.0, 0.0, 0.0, 0.0]}, T_imu_cam)
-    if imu_csv is not None and Path(imu_csv).is_file():
+    if imu is not None:
+        imu_csv, ns = imu
         (mav0 / "imu0").mkdir()
         _link_or_copy(Path(imu_csv), mav0 / "imu0" / "data.csv")
         n = calib.imu_noise
-        ns = imu_stamps_ns if imu_stamps_ns is not None else \
-            np.loadtxt(imu_csv, dtype=np.int64, delimiter=",", comments="#", usecols=0, ndmin=1)
         _sensor_yaml(mav0 / "imu0" / "sensor.yaml", {
             "sensor_type": "imu", "comment": "cgsim simulated IMU (the body frame)",
             "rate_hz": _rate(ns, extra.get("imu_rate_hz")),

@@ -31,6 +31,8 @@ from .errors import DatasetFormatError
 #: Quaternions whose norm is within this of 1 are normalised silently; TUM's own ground
 #: truth is printed with 4 decimals, which leaves norms up to ~1e-4 away from 1.
 QUAT_NORM_TOL = 1e-2
+#: Timestamps are kept as int64 nanoseconds: |t| must stay below 2^63 ns (about 292 years).
+INT64_NS_LIMIT = 2 ** 63
 
 #: Published intrinsics of the TUM RGB-D colour cameras (640x480), with their
 #: (k1, k2, p1, p2, k3) distortion. fr1/fr2 images are NOT undistorted in the dataset;
@@ -114,10 +116,6 @@ def parse_time_ns(path: str | Path, lineno: int | None, token: str) -> int:
         raise DatasetFormatError(path, lineno, f"timestamp {token!r} seconds is beyond the int64 nanosecond range "
                                  "(292 years); TUM files hold seconds: is it in nanoseconds?")
     return ns
-
-
-#: Timestamps are kept as int64 nanoseconds: |t| must stay below 2^63 ns (about 292 years).
-INT64_NS_LIMIT = 2 ** 63
 
 
 def _plain_decimal_ns(token: str) -> int | None:

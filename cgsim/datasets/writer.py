@@ -103,6 +103,8 @@ class DatasetWriter:
         self._rgb: list[tuple[float, str]] = []
         self._depth: list[tuple[float, str]] = []
         self._gt_t: list[float] = []
+        self._rgb_ns: list[int] = []  # each frame's stamp as stored (ns), for the EuRoC view
+        self._gt_ns: list[int] = []
         self._gt_T: list[np.ndarray] = []
         self._last_ns: int | None = None
         self._imu: list[ImuSamples] = []
@@ -149,10 +151,12 @@ class DatasetWriter:
         # Only now, with every PNG of the frame on disk, does the frame enter the indices.
         self._last_ns = ns
         self._rgb.append((float(t), rgb_name))
+        self._rgb_ns.append(ns)
         if depth is not None:
             self._depth.append((float(t), depth_name))
         if T_world_cam is not None:
             self._gt_t.append(float(t))
+            self._gt_ns.append(ns)
             self._gt_T.append(T_world_cam)
 
     def add_imu(self, samples: ImuSamples) -> None:
@@ -178,6 +182,7 @@ class DatasetWriter:
         self.closed = True
         r = self.root
         self._atomic(r / "calib.yaml", lambda p: write_calib(p, self._calib))
+        imu = None
         if self._imu:
             imu = ImuSamples(np.concatenate([s.t for s in self._imu]), np.concatenate([s.accel for s in self._imu]),
                              np.concatenate([s.gyro for s in self._imu]) if self._imu_gyro else None)
@@ -201,12 +206,10 @@ class DatasetWriter:
         from .euroc_view import write_euroc_view
 
         try:
-            write_euroc_view(r, self._calib, [(parse_time_ns("close", None, format_time(t)), name) for t, name in self._rgb],
-                             r / "imu0" / "data.csv" if (self._imu and self._imu_gyro) else None,
-                             (np.array([parse_time_ns("close", None, format_time(t)) for t in self._gt_t], dtype=np.int64),
-                              np.stack(self._gt_T)) if self._gt_t else None,
-                             imu_stamps_ns=np.round(np.concatenate([s.t for s in self._imu]) * 1e9).astype(np.int64)
-                             if self._imu else None)
+            write_euroc_view(r, self._calib, list(zip(self._rgb_ns, (name for _, name in self._rgb))),
+                             (r / "imu0" / "data.csv", np.round(imu.t * 1e9).astype(np.int64))
+                             if imu is not None and imu.gyro is not None else None,
+                             (np.array(self._gt_ns, dtype=np.int64), np.stack(self._gt_T)) if self._gt_t else None)
         except OSError as exc:
             warnings.warn(f"{r / 'mav0'}: the EuRoC view was not written ({exc}); the TUM recording is complete")
 
