@@ -20,11 +20,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
-    from cgsim import jsonio
     from pathlib import Path
 
+    from cgsim import jsonio
     from cgsim.cli.main import CliError
     from cgsim.mission.report import metrics_table, pairs_table
     from cgsim.mission.rescore import rescore_run

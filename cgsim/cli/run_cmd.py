@@ -82,8 +82,7 @@ def run(args: argparse.Namespace) -> int:
             print(n)
         return 0
     spec = load_mission(args.mission, **overrides(args))
-    # the folder run_mission / run_distributed will write (their defaults)
-    _say_if_replacing(Path(args.out or spec.output or f"runs/{spec.name}{'-distributed' if args.distributed else ''}"))
+    _say_if_replacing(spec.run_dir(args.out, distributed=args.distributed))
     record = False if args.no_record else None
     if args.distributed:
         from cgsim.mission.distributed import run_distributed

@@ -22,11 +22,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-
-    from cgsim import jsonio
     from pathlib import Path
 
+    from cgsim import jsonio
     from cgsim.cli.main import CliError
 
     if args.stream_rate is not None and not args.stream_rate > 0:

@@ -458,7 +458,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
     from server.runtime import CollabServer, ServerConfig, make_endpoint
 
     t_wall = time.perf_counter()
-    run_dir = Path(out_dir or spec.output or f"runs/{spec.name}")
+    run_dir = spec.run_dir(out_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     save_mission(spec, run_dir / "mission.yaml")
     timings: dict[str, float] = {}

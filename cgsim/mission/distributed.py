@@ -176,7 +176,7 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
     from cgsim.mission.deterministic import RunResult, finish_run, peak_rss_mib
 
     t_wall = time.perf_counter()
-    run_dir = Path(out_dir or spec.output or f"runs/{spec.name}-distributed").resolve()
+    run_dir = spec.run_dir(out_dir, distributed=True).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     save_mission(spec, run_dir / "mission.yaml")
     for stale in ("summary.json", "pairs.json", "global_map.ply"):

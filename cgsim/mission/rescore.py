@@ -144,7 +144,7 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     out["keyframes"] = int(len(tk))
     out["imu_scale"] = _imu_scale(d, t, T, cam)
     gt_file = run_dir / "gt" / f"{name}.txt"
-    missing = out.setdefault("not_scored", [])  # what could not be scored, and why (rescore_run reads it)
+    missing: list[str] = []  # what could not be scored, and why: out["not_scored"] (rescore_run reads it)
     if not gt_file.is_file():
         missing.append(f"gt/{name}.txt is missing: no ATE / RPE")
     elif len(t) < 3:
@@ -177,8 +177,8 @@ def score_agent(run_dir: str | Path, name: str, cam: dict) -> dict:
     if not (d / "map.ply").is_file():
         missing.append(f"agents/{name}/map.ply is missing: no PSNR / SSIM / depth L1")
     out.update(_render_scores(d / "map.ply", Tk, rgb, gt_depth, cam))
-    if not missing:
-        del out["not_scored"]
+    if missing:
+        out["not_scored"] = missing
     return out
 
 

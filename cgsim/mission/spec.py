@@ -192,6 +192,11 @@ class MissionSpec:
     def with_(self, **kw) -> "MissionSpec":
         return replace(self, **kw)
 
+    def run_dir(self, out_dir: str | Path | None = None, distributed: bool = False) -> Path:
+        """The run folder: ``out_dir``, else the mission's ``output``, else runs/<name> (with
+        ``-distributed`` for a distributed run)."""
+        return Path(out_dir or self.output or f"runs/{self.name}{'-distributed' if distributed else ''}")
+
     def slam_config(self):
         """The resolved agents.config.SlamConfig (overrides + models + seed)."""
         from agents.config import SlamConfig
@@ -626,7 +631,7 @@ def load_mission(name_or_path: str | Path | dict, **overrides) -> MissionSpec:
         # into the document before parsing, so an override is validated like the file's own value
         # (a --duration of 0.1 s at 5 fps is "fewer than 3 frames", not a one-frame run)
         d = {**d, **overrides}
-    return parse_mission(d, path) if path is not None else parse_mission(d)
+    return parse_mission(d, path)
 
 
 def _clean(v):

@@ -145,24 +145,20 @@ def _netvlad(**kw):
     return NetVladEncoder(**kw)
 
 
-def _vlad_options() -> set[str]:
-    import inspect
+def _constructor_options(module: str, cls: str, extra: tuple[str, ...] = ()):
+    """For encoder_options(): the parameters of ``module.cls``'s constructor (and ``extra``,
+    the options its factory takes itself), imported only when asked."""
+    def options() -> set[str]:
+        import importlib
+        import inspect
 
-    from .encoder_vlad import VladEncoder
-
-    return set(inspect.signature(VladEncoder).parameters) | {"device"}
-
-
-def _netvlad_options() -> set[str]:
-    import inspect
-
-    from .encoder_netvlad import NetVladEncoder
-
-    return set(inspect.signature(NetVladEncoder).parameters)
+        return set(inspect.signature(getattr(importlib.import_module(module, __package__), cls)).parameters) | set(extra)
+    return options
 
 
-_vlad.options = _vlad_options        # what encoder_options() reports for the built-in encoders
-_netvlad.options = _netvlad_options
+# what encoder_options() reports for the built-in encoders (_vlad takes and drops "device")
+_vlad.options = _constructor_options(".encoder_vlad", "VladEncoder", ("device",))
+_netvlad.options = _constructor_options(".encoder_netvlad", "NetVladEncoder")
 
 
 def encoder_options(name: str) -> set[str] | None:

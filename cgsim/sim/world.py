@@ -8,8 +8,8 @@ The PettingZoo environment (:mod:`cgsim.env`) and the dataset exporter only read
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass, field, replace
+
 import numpy as np
 
 from cgsim.types import CameraIntrinsics, Frame, GroundTruth, ImuNoise, ImuSamples
@@ -39,6 +39,7 @@ class AgentSpec:
 MAX_AGENTS = 32
 MAX_RENDER_SIDE = 4096
 MAX_DURATION_S = 86400.0
+
 
 @dataclass(frozen=True)
 class WorldConfig:
