@@ -175,6 +175,21 @@ class DatasetWriter:
         self._imu.append(ImuSamples(t.copy(), np.array(samples.accel, dtype=np.float64),
                                     None if not has_gyro else np.array(samples.gyro, dtype=np.float64)))
 
+    def discard(self) -> None:
+        """Close a writer that never got a frame (the run failed first) without writing a
+        recording: no header-only rgb.txt that would make the folder look recorded and
+        refuse the next try. Only the empty folders this writer made are removed."""
+        if self.closed:
+            return
+        if self._rgb:
+            raise RuntimeError(f"{self.root}: discard() after {len(self._rgb)} frames; close() keeps them")
+        self.closed = True
+        for d in (self.root / "rgb", self.root / "depth", self.root):
+            try:
+                d.rmdir()  # only when empty: nothing anyone else wrote goes
+            except OSError:
+                pass
+
     def close(self) -> None:
         """Write rgb.txt, depth.txt, groundtruth.txt, accelerometer.txt, imu0/data.csv, calib.yaml."""
         if self.closed:
@@ -196,8 +211,14 @@ class DatasetWriter:
             self._atomic(r / "groundtruth.txt", lambda p: write_tum_trajectory(
                 p, np.asarray(self._gt_t), np.stack(self._gt_T),
                 header=f"ground truth trajectory (cgsim), T_world_cam\nwritten by cgsim {cgsim.__version__}"))
-        self._atomic(r / "depth.txt", lambda p: write_tum_list(
-            p, [x[0] for x in self._depth], [x[1] for x in self._depth], f"depth maps (uint16, {self._scale:g} per metre, 0 = unknown)\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))
+        if self._depth:
+            self._atomic(r / "depth.txt", lambda p: write_tum_list(
+                p, [x[0] for x in self._depth], [x[1] for x in self._depth], f"depth maps (uint16, {self._scale:g} per metre, 0 = unknown)\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))
+        else:  # an RGB-only recording (--no-depth): no empty depth/ or header-only depth.txt
+            try:
+                (r / "depth").rmdir()
+            except OSError:
+                pass
         # rgb.txt last of the TUM files: its presence is what marks the folder as a complete recording.
         self._atomic(r / "rgb.txt", lambda p: write_tum_list(
             p, [x[0] for x in self._rgb], [x[1] for x in self._rgb], f"color images\nwritten by cgsim {cgsim.__version__}\ntimestamp filename"))

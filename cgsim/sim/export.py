@@ -53,6 +53,7 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
             writers.append(DatasetWriter(out_dir / spec.name, world.intrinsics, world.T_cam_imu,
                                          world.imus[i].noise, extra_calib=extra, overwrite=overwrite))
         bar = tqdm(total=world.n_frames * len(writers), desc="rendering", unit="frame", disable=not progress)
+        failed = False
         try:
             for k in range(world.n_frames):
                 for i, w in enumerate(writers):
@@ -64,10 +65,14 @@ def export_dataset(config: WorldConfig, out_dir: str | Path, write_depth: bool =
                         continue
                     w.add_frame(frame.t, frame.rgb, gt.depth if write_depth else None, gt.T_world_cam)
                     bar.update(1)
+        except BaseException:
+            failed = True
+            raise
         finally:
             bar.close()
             for w in writers:
-                w.close()
+                # frames written before a failure are kept; a folder that got none is not a recording
+                w.discard() if failed and len(w) == 0 else w.close()
         n_frames = world.n_frames
         written = [len(w) for w in writers]
     seconds = time.perf_counter() - t0

@@ -193,6 +193,9 @@ class World:
         from cgsim.sim.trajectory import Trajectory
 
         t, T = read_tum_trajectory(spec.trajectory_file, duplicates="first")
+        if len(t) == 0:
+            raise ValueError(f"{spec.trajectory_file}: no poses (the file is empty or only comments); a TUM "
+                             f"trajectory has lines 'timestamp tx ty tz qx qy qz qw'")
         t = t - t[0]
         keep = t <= duration + 0.2
         t, T = t[keep], T[keep]
@@ -256,9 +259,17 @@ class World:
             sel = (full.t > t0) & (full.t <= t1)
             s = ImuSamples(full.t[sel], full.accel[sel], full.gyro[sel])
         else:
-            s = imu.synthesize(tr, tr.t_start + t0, tr.t_start + t1)
+            s = imu.synthesize(tr, max(tr.t_start + t0, self._first_imu_stamp(agent)), tr.t_start + t1)
             s = ImuSamples(s.t - tr.t_start, s.accel, s.gyro)
         return s if self.realism is None else self.realism.apply_imu(agent, s)
+
+    def _first_imu_stamp(self, agent: int) -> float:
+        """Exclusive lower bound of the IMU stamps that exist: with a positive Kalibr offset
+        (t_imu = t_cam + offset) the sample stamped t measures the motion at t - offset, so the
+        stream starts ``offset`` after the trajectory does; the camera's first frames simply
+        have no samples before it (the IMU was not recording yet), as on a real device."""
+        tr, imu = self.trajectories[agent], self.imus[agent]
+        return tr.t_start + imu.time_offset_s - 1e-9 if imu.time_offset_s > 0 else -np.inf
 
     def _full_imu(self, agent: int) -> ImuSamples | None:
         imu = self.imus[agent]
@@ -268,7 +279,8 @@ class World:
         tr = self.trajectories[agent]
         t_end = min(float(self.frame_times[-1]), tr.t_end - tr.t_start - abs(imu.time_offset_s))
         try:
-            s = imu.synthesize(tr, tr.t_start - 0.5 / imu.rate_hz, tr.t_start + t_end)
+            s = imu.synthesize(tr, max(tr.t_start - 0.5 / imu.rate_hz, self._first_imu_stamp(agent)),
+                               tr.t_start + t_end)
         except ValueError:
             return None
         if len(s) == 0:

@@ -157,3 +157,76 @@ def test_the_euroc_view_matches_the_tum_files(exported):
     gt = read_euroc_groundtruth(mav0 / "state_groundtruth_estimate0" / "data.csv")
     np.testing.assert_allclose(gt.t, seq.timestamps, atol=1e-9)
     np.testing.assert_allclose(gt.T_ref_imu @ se3_inverse(seq.T_cam_imu), seq.gt_poses, atol=1e-6)
+    chain = yaml.safe_load((mav0 / "camchain-imucam.yaml").read_text())["cam0"]   # Kalibr's format
+    np.testing.assert_allclose(np.array(chain["T_cam_imu"]), seq.T_cam_imu, atol=1e-12)
+    assert chain["intrinsics"] == cam["intrinsics"] and chain["timeshift_cam_imu"] == 0.0
+    kimu = yaml.safe_load((mav0 / "imu.yaml").read_text())
+    assert kimu["update_rate"] == 200.0 and kimu["accelerometer_random_walk"] == ImuNoise().accel_random_walk
+
+
+def test_kalibr_timeshift_combines_the_world_offset_and_the_realism_clock():
+    """t_imu = t_cam + shift: a realism camera clock stamps t + offset on a true-time IMU, so its
+    offset enters with a minus sign; the clean world's time_offset_s enters as it is."""
+    from cgsim.datasets.calib import Calibration
+    from cgsim.datasets.euroc_view import timeshift_cam_imu
+    from cgsim.types import CameraIntrinsics
+
+    K = CameraIntrinsics.from_fov(32, 24, 60.0)
+    extra = {"time_offset_s": 0.004, "realism": {"camera": {"time_sync": {"offset_s": 0.03, "drift_ppm": 100.0}}}}
+    assert timeshift_cam_imu(Calibration(K, np.eye(4), ImuNoise(), extra)) == (pytest.approx(-0.026), 100.0)
+    assert timeshift_cam_imu(Calibration(K, np.eye(4), ImuNoise(), {})) == (0.0, 0.0)
+
+
+def _imu_csv(path):
+    a = np.loadtxt(path, delimiter=",", comments="#")
+    return a[:, 0].astype(np.int64), a[:, 1:4]
+
+
+def test_a_positive_time_offset_starts_the_imu_late_with_the_shifted_motion(tmp_path):
+    """Kalibr's t_imu = t_cam + offset with offset > 0: the sample stamped t measures the motion
+    at t - offset, so the stream starts at the offset (it used to fail asking for motion before
+    the trajectory), and its samples are the zero-offset ones shifted by it."""
+    base = ["dataset", "--scene", "office", "--profile", "desk-sweep", "--seconds", "0.5", "--width", "32",
+            "--height", "24", "--no-noise", "--quiet"]
+    assert cli(base + ["--out", str(tmp_path / "zero")]) == 0
+    assert cli(base + ["--out", str(tmp_path / "late"), "--time-offset", "0.05"]) == 0
+    t0, g0 = _imu_csv(tmp_path / "zero" / "agent_0" / "imu0" / "data.csv")
+    t1, g1 = _imu_csv(tmp_path / "late" / "agent_0" / "imu0" / "data.csv")
+    assert t1[0] == 50_000_000                        # the first sample whose motion exists
+    shift = 10                                         # 0.05 s at 200 Hz
+    n = len(t1)
+    np.testing.assert_array_equal(t1, t0[shift:shift + n])
+    np.testing.assert_allclose(g1, g0[:n], atol=1e-12)  # stamp t <-> the zero-offset stamp t - 0.05
+    assert len(load_sequence(tmp_path / "late" / "agent_0")) == 6
+
+
+def test_an_export_that_fails_before_its_first_frame_leaves_no_recording(tmp_path, monkeypatch):
+    """Otherwise the header-only rgb.txt marks the folder as recorded and the retry is refused."""
+    def boom(self, agent, k):
+        raise RuntimeError("renderer died")
+
+    monkeypatch.setattr(World, "frame", boom)
+    with pytest.raises(RuntimeError, match="renderer died"):
+        export_dataset(CFG, tmp_path, progress=False)
+    assert not (tmp_path / "agent_0" / "rgb.txt").exists() and not (tmp_path / "agent_0").exists()
+    monkeypatch.undo()
+    assert export_dataset(CFG, tmp_path, progress=False)["frames_written"] == [6, 6]
+
+
+def test_dataset_cli_names_an_empty_trajectory_and_the_default_profile(tmp_path, capsys):
+    empty = tmp_path / "empty.txt"
+    empty.write_text("# only a comment\n")
+    rc = cli(["dataset", "--scene", "office", "--seconds", "0.2", "--trajectory", str(empty), "--out",
+              str(tmp_path / "a"), "--quiet"])
+    assert rc == 2 and f"{empty}: no poses" in capsys.readouterr().err
+    rc = cli(["dataset", "--scene", "office", "--seconds", "0.2", "--out", str(tmp_path / "b"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "room-tour is --profile's default" in err and "--profile square" in err
+
+
+def test_an_rgb_only_export_has_no_depth_files(tmp_path):
+    export_dataset(CFG, tmp_path, write_depth=False, progress=False)
+    root = tmp_path / "agent_0"
+    assert not (root / "depth").exists() and not (root / "depth.txt").exists()
+    seq = load_sequence(root)
+    assert len(seq) == 6 and seq.ground_truth(0).depth is None
