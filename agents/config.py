@@ -851,6 +851,8 @@ def load_config(path: str | Path) -> SlamConfig:
         raise ConfigError(f"{path}: not a text file ({e})") from None
     except IsADirectoryError:
         raise ConfigError(f"{path}: is a folder, not a config file") from None
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found (presets: agents/configs/*.yaml)") from None
     try:
         return SlamConfig.from_dict(data)
     except ConfigError as e:

@@ -5,12 +5,16 @@ from __future__ import annotations
 import argparse
 
 
+DEFAULT_PROFILE = "room-tour"
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scene", default="apartment", help="scene name (see `cgsim scenes`) or apartment-<seed>")
     p.add_argument("--agents", type=int, default=1, help="number of agents (default 1)")
-    p.add_argument("--profile", default="room-tour",
+    p.add_argument("--profile", default=None,
                    help="motion profile for every agent, or a comma list, one per agent (square, fast-straight, "
-                        "slow-straight, ego-centric, desk-sweep, room-tour)")
+                        f"slow-straight, ego-centric, desk-sweep, room-tour; default {DEFAULT_PROFILE}, which "
+                        "needs a scene with 2+ rooms such as apartment)")
     p.add_argument("--seconds", type=float, default=10.0, help="duration in seconds (default 10)")
     p.add_argument("--out", required=True, help="output folder; one agent_<i>/ folder per agent")
     p.add_argument("--width", type=int, default=160)
@@ -64,7 +68,7 @@ def config_from_args(args: argparse.Namespace):
 
     if args.agents < 1:
         raise CliError(f"--agents must be >= 1, got {args.agents}")
-    profiles = [p.strip() for p in args.profile.split(",") if p.strip()]
+    profiles = [p.strip() for p in (args.profile or DEFAULT_PROFILE).split(",") if p.strip()]
     if len(profiles) == 1:
         profiles *= args.agents
     if len(profiles) != args.agents:
@@ -98,9 +102,16 @@ def run(args: argparse.Namespace) -> int:
                                  overwrite=args.overwrite)
     except FileExistsError as exc:
         raise CliError(f"{exc}; pass --overwrite to replace it, or choose another --out") from None
+    except ValueError as exc:
+        if args.profile is None and not args.trajectory and DEFAULT_PROFILE in str(exc):
+            # the user never named a profile: say where the failing one came from
+            raise CliError(f"{exc} ({DEFAULT_PROFILE} is --profile's default; scene {args.scene!r} needs "
+                           f"another, e.g. --profile square or desk-sweep)") from None
+        raise
     written = summary["frames_written"]
     dropped = sum(summary["frames"] - n for n in written)
-    note = f"; {dropped} frames dropped by the realism preset are not written" if dropped else ""
-    print(f"wrote {summary['frames']} frames x {summary['agents']} agents to {args.out}{note} "
+    frames = f"{summary['frames']} frames" if not dropped else \
+        f"{'/'.join(str(n) for n in written)} of {summary['frames']} frames ({dropped} dropped by the realism preset)"
+    print(f"wrote {frames} x {summary['agents']} agents to {args.out} "
           f"({summary['seconds']:.1f} s, {summary['agent_frames_per_s']:.0f} agent-frames/s)")
     return 0

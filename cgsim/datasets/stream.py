@@ -164,8 +164,11 @@ def load_sequence(path: str | Path, intrinsics: CameraIntrinsics | None = None, 
     rgb_txt = root / "rgb.txt"
     if not rgb_txt.is_file():
         empty = not any(root.iterdir())
+        agents = sorted(p.name for p in root.glob("*/rgb.txt") for p in [p.parent])
+        hint = (f"; this looks like a `cgsim dataset --out` folder: pass one agent's folder, e.g. "
+                f"{root / agents[0]}" if agents else "")
         raise DatasetFormatError(rgb_txt, None, ("folder is empty; " if empty else "") +
-                                 "rgb.txt not found (expected TUM RGB-D layout: rgb.txt, rgb/, depth.txt, ...)")
+                                 "rgb.txt not found (expected TUM RGB-D layout: rgb.txt, rgb/, depth.txt, ...)" + hint)
     notes: list[str] = []
 
     calibration, calib, T_known, noise_known = _load_calibration(root, intrinsics, notes)
@@ -228,7 +231,8 @@ def _load_calibration(root: Path, intrinsics: CameraIntrinsics | None,
         found = tum_camera_for(root.resolve().name)
         if found is None:
             raise DatasetFormatError(calib_path, None, "not found, and the folder name does not name a TUM camera"
-                                     " (freiburg1/2/3); pass intrinsics= to load_sequence")
+                                     " (freiburg1/2/3): write a calib.yaml with K, width, height, T_cam_imu and imu_noise "
+                                     "(docs/datasets.md), or from Python pass intrinsics= to load_sequence")
         key, intrinsics, dist = found
         extra.update({"tum_camera": key, "distortion": dist})
         notes.append(f"intrinsics: TUM's published {key} values (images are not undistorted: distortion {dist})")

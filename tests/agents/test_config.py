@@ -46,6 +46,11 @@ def test_bad_fields_are_named(d, where):
         SlamConfig.from_dict(d)
 
 
+def test_a_missing_config_file_is_named(tmp_path):
+    with pytest.raises(ConfigError, match=r"nope\.yaml: config file not found"):
+        load_config(tmp_path / "nope.yaml")
+
+
 def test_yaml_error_names_file(tmp_path):
     p = tmp_path / "bad.yaml"
     p.write_text("tracking:\n  nope: 1\n")

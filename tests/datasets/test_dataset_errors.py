@@ -54,6 +54,12 @@ def test_missing_rgb_txt(folder):
     assert e.file == str(folder / "rgb.txt") and "not found" in e.message
 
 
+def test_a_dataset_parent_folder_points_at_its_agent_folders(folder):
+    """`cgsim dataset --out D` writes D/agent_<i>/: passing D names the folder to pass instead."""
+    e = _err(folder.parent)
+    assert "not found" in e.message and str(folder) in e.message
+
+
 def test_rgb_txt_lists_missing_file(folder):
     (folder / "rgb" / "0.060000.png").unlink()
     e = _err(folder)
@@ -121,6 +127,7 @@ def test_no_calib_and_no_tum_name(folder):
     (folder / "calib.yaml").unlink()
     e = _err(folder)
     assert e.file == str(folder / "calib.yaml") and "intrinsics=" in e.message
+    assert "write a calib.yaml with K, width, height" in e.message  # what a CLI user can do
     seq = load_sequence(folder, intrinsics=CameraIntrinsics.from_fov(W, H, 60.0))
     assert not seq.T_cam_imu_known
 
