@@ -102,7 +102,7 @@ def serve(args: argparse.Namespace) -> int:
             from .merge import GlobalMap
 
             gm = GlobalMap(align)
-        stage = GlobalMapStage(args.out or state / "global", gm)
+        stage = GlobalMapStage(args.out or state / "merged", gm)  # the layout of a mission run folder
     try:
         udp = UdpEndpoint(bind=(args.host, args.port))
     except (OSError, OverflowError) as exc:  # address in use, unknown host, no such interface

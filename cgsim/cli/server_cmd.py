@@ -65,7 +65,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--merge", choices=["globalmap", "none"], default="globalmap",
                    help="what to do with complete submaps: align + merge into a global map (default), "
                         "or only store them")
-    p.add_argument("--out", default=None, help="global map output folder (default STATE_DIR/global)")
+    p.add_argument("--out", default=None, help="global map output folder (default STATE_DIR/merged: global_map.ply, global/agent_<i>.txt, pairs.json, summary.json)")
     p.add_argument("--liveness-timeout", type=float, default=10.0, help="seconds before a silent agent is "
                                                                         "considered gone")
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
