@@ -12,6 +12,7 @@ from .euroc import (
     read_euroc_imu,
     write_euroc_imu,
 )
+from .groundtruth import GroundTruthTrajectory, load_groundtruth
 from .stream import Sequence, load_sequence
 from .tum import (
     TUM_CAMERAS,
@@ -28,7 +29,7 @@ from .writer import DatasetWriter, encode_depth
 
 __all__ = [
     "Calibration", "read_calib", "write_calib", "DatasetFormatError", "EUROC_IMU_HEADER", "EurocGroundTruth",
-    "read_euroc_groundtruth", "read_euroc_imu", "write_euroc_imu", "Sequence", "load_sequence", "TUM_CAMERAS",
+    "read_euroc_groundtruth", "read_euroc_imu", "write_euroc_imu", "GroundTruthTrajectory", "load_groundtruth", "Sequence", "load_sequence", "TUM_CAMERAS",
     "associate", "read_tum_accelerometer", "read_tum_list", "read_tum_trajectory", "tum_camera_for",
     "write_tum_accelerometer", "write_tum_list", "write_tum_trajectory", "DatasetWriter", "encode_depth",
 ]

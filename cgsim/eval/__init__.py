@@ -7,6 +7,7 @@
 - :mod:`cgsim.eval.mapping`: ``map_metrics`` (accuracy / completion / completion ratio)
 - :mod:`cgsim.eval.imu_scale`: ``imu_scale_check`` (the trajectory's metric scale as the IMU sees it, no ground truth)
 - :mod:`cgsim.eval.plots`: report figures (PNG)
+- :mod:`cgsim.eval.score`: ``score_trajectory_file`` (a TUM file against a dataset's ground truth, ``cgsim eval --trajectory``), ``score_slam_output``
 
 Metres, seconds and radians in every result; cm / deg only in ``summary()`` strings and plots.
 Names are imported lazily (PEP 562) so ``import cgsim.eval`` does not pull in torch, trimesh
@@ -32,6 +33,7 @@ _EXPORTS = {
     "lpips": ("LpipsResult", "LpipsWeightsError", "compute_lpips", "lpips_available", "lpips_unavailable_reason"),
     "imu_scale": ("ImuScaleResult", "imu_scale_check", "camera_stamps_to_imu_clock"),
     "plots": ("image_grid", "plot_bandwidth", "plot_errors_over_time", "plot_trajectories_topview"),
+    "score": ("read_estimate", "score_trajectory", "score_trajectory_file", "is_slam_output", "score_slam_output"),
 }
 _WHERE = {name: mod for mod, names in _EXPORTS.items() for name in names}
 
