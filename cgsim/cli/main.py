@@ -20,8 +20,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "agent": ("agent_cmd", "run one SLAM agent on a dataset against a server"),
     "run": ("run_cmd", "run a mission end to end (deterministic, or --distributed over UDP)"),
     "demo": ("demo_cmd", "the default two-agent apartment mission, with a report (a few minutes)"),
-    "eval": ("eval_cmd", "re-score a run folder from its files"),
-    "compare": ("compare_cmd", "compare run folders side by side, with deltas"),
+    "eval": ("eval_cmd", "re-score a run folder or a cgsim slam output, or score any TUM trajectory against "
+                         "a dataset's ground truth"),
+    "compare": ("compare_cmd", "compare run folders (missions, or cgsim slam outputs) side by side, with deltas"),
     "ablate": ("ablate_cmd", "run a mission's ablation variants and print the paper-style table"),
     "sweep": ("sweep_cmd", "run missions x seeds in parallel worker processes, one table"),
 }
