@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["write_report", "FIGURES", "metrics_table", "compare_table", "parse_report_numbers", "fmt"]
+__all__ = ["write_report", "FIGURES", "metrics_table", "compare_table", "SLAM_ROWS", "parse_report_numbers",
+           "fmt"]
 
 FIGURES = ("fig_trajectories_before.png", "fig_trajectories_after.png", "fig_bandwidth.png", "fig_keyframes.png")
 
@@ -76,6 +77,20 @@ AGENT_COLUMNS = (
 )
 
 
+SLAM_ROWS = (
+    # a ``cgsim slam`` / ``cgsim agent --out`` metrics.json (flat, one agent), for ``cgsim compare``
+    ("ATE [cm]", lambda m: _cm(m.get("ate_rmse_m"))),
+    ("ATE Sim3 [cm]", lambda m: _cm(m.get("ate_rmse_sim3_m"))),
+    ("ATE origin [cm]", lambda m: _cm(m.get("ate_rmse_origin_m"))),
+    ("Sim3 scale", lambda m: m.get("sim3_scale")),
+    ("IMU scale", lambda m: _imu_scale_cell(m.get("imu_scale"))),
+    *((label, lambda m, k=k: m.get(k)) for label, k in (
+        ("PSNR [dB]", "psnr_db"), ("SSIM", "ssim"), ("frames", "frames"), ("keyframes", "keyframes"),
+        ("Gaussians", "gaussians"), ("fps", "fps"), ("peak RSS [MiB]", "peak_rss_mib"),
+        ("depth model", "depth_model"), ("motion prior", "motion_prior"), ("dataset", "dataset"))),
+)
+
+
 def _md_table(header: list[str], rows: list[list[str]]) -> str:
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     out += ["| " + " | ".join(r) + " |" for r in rows]
@@ -122,20 +137,23 @@ def _mean(xs):
     return float(np.mean(xs)) if xs else None
 
 
-def compare_table(runs: dict[str, dict]) -> str:
-    """Markdown: the summary numbers of several runs side by side, with deltas against the first."""
+def compare_table(runs: dict[str, dict], keys=None) -> str:
+    """Markdown: the summary numbers of several runs side by side, with deltas against the first.
+    ``keys``: (label, metrics -> value) rows; default the mission rows (SUMMARY_KEYS, then the
+    first AGENT_COLUMNS of every agent)."""
     names = list(runs)
     header = ["metric"] + names + ([f"delta ({n} - {names[0]})" for n in names[1:]] if len(names) > 1 else [])
     rows = []
-    keys = list(SUMMARY_KEYS)
-    agent_names = []
-    for m in runs.values():
-        for a in m.get("agents", {}):
-            if a not in agent_names:
-                agent_names.append(a)
-    for a in agent_names:
-        for label, f in AGENT_COLUMNS[:6]:
-            keys.append((f"{a} {label}", lambda m, a=a, f=f: f(m.get("agents", {}).get(a, {}))))
+    if keys is None:
+        keys = list(SUMMARY_KEYS)
+        agent_names = []
+        for m in runs.values():
+            for a in m.get("agents", {}):
+                if a not in agent_names:
+                    agent_names.append(a)
+        for a in agent_names:
+            for label, f in AGENT_COLUMNS[:6]:
+                keys.append((f"{a} {label}", lambda m, a=a, f=f: f(m.get("agents", {}).get(a, {}))))
     for label, f in keys:
         vals = [f(m) for m in runs.values()]
         row = [label] + [fmt(v) for v in vals]
