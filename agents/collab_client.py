@@ -537,8 +537,10 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
                "remote_encodings": len(client.remote), "dynamic_matches": dk.matches,
                "forced_keyframes": dk.forced, "submap_bytes": len(msg.encode()), "uploaded": done}
     if out_dir is not None:
+        from .runner import write_slam_outputs
+
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        agent.gmap.to_ply(out / "map.ply")
+        # trajectory.txt, keyframes.txt, map.ply, metrics.json as cgsim slam writes them (cgsim eval OUT)
+        write_slam_outputs(out, agent, seq, dataset_dir, model)
         (out / "collab.json").write_text(json.dumps(summary, indent=2))
     return summary

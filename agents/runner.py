@@ -23,7 +23,8 @@ from cgsim import jsonio
 from .agent import SlamAgent
 from .config import SlamConfig, save_config
 
-__all__ = ["run_slam", "evaluate_trajectory"]
+__all__ = ["run_slam", "evaluate_trajectory", "write_trajectories", "accuracy_metrics",
+           "write_slam_outputs"]
 
 
 def _peak_rss_mib() -> float:
@@ -102,6 +103,54 @@ def _render_metrics(agent: SlamAgent) -> dict:
         ss.append(ssim(img, ref))
     return {"psnr_db": float(np.mean(ps)) if ps else float("nan"),
             "ssim": float(np.mean(ss)) if ss else float("nan")}
+
+
+def write_trajectories(out: Path, agent: SlamAgent) -> tuple[np.ndarray, np.ndarray]:
+    """out/trajectory.txt (every processed frame, at its rgb.txt stamp) and out/keyframes.txt, TUM,
+    T_world_cam with world = the first camera: what ``cgsim slam`` and ``cgsim agent`` write, so
+    ``cgsim eval OUT`` and other tools read both the same. Returns the trajectory (t, T)."""
+    from cgsim.datasets import write_tum_trajectory
+
+    t, T_est = agent.trajectory
+    write_tum_trajectory(out / "trajectory.txt", t, T_est, header="cgsim SLAM estimate, T_world_cam, world = first camera")
+    tk, Tk = agent.keyframe_trajectory
+    write_tum_trajectory(out / "keyframes.txt", tk, Tk, header="cgsim SLAM keyframes, T_world_cam")
+    return t, T_est
+
+
+def accuracy_metrics(seq, agent: SlamAgent, t: np.ndarray, T_est: np.ndarray) -> dict:
+    """The scores of a run's first len(t) frames: ATE against the dataset's ground truth
+    (evaluate_trajectory; NaN without one), PSNR / SSIM of the map at the keyframes, and the IMU
+    scale check (no ground truth). The first keys of ``cgsim slam``'s metrics.json."""
+    n = len(t)
+    metrics: dict = {}
+    try:
+        metrics.update(evaluate_trajectory(T_est, np.asarray(seq.gt_poses[:n]),
+                                           np.asarray(seq.gt_valid[:n], dtype=bool)))
+    except Exception as e:  # evaluation must not lose the run's outputs
+        metrics.update({"ate_rmse_m": float("nan"), "ate_rmse_sim3_m": float("nan"), "ate_error": str(e)})
+    metrics.update(_render_metrics(agent))
+    metrics["imu_scale"] = _imu_scale(seq, t, T_est)
+    return metrics
+
+
+def write_slam_outputs(out_dir: str | Path, agent: SlamAgent, seq, dataset_dir: str | Path, depth_model) -> dict:
+    """The outputs of an agent run outside :func:`run_slam` (``cgsim agent --out``): trajectory.txt,
+    keyframes.txt and map.ply as run_slam writes them, and a metrics.json with accuracy_metrics and
+    what produced them (no speed or memory figures). The dataset is named as in run_slam's, so
+    ``cgsim eval OUT`` re-scores it. Returns the metrics."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t, T_est = write_trajectories(out, agent)
+    agent.gmap.to_ply(out / "map.ply")
+    metrics = accuracy_metrics(seq, agent, t, T_est)
+    metrics.update({"frames": len(t), "keyframes": len(agent.keyframes), "gaussians": len(agent.gmap),
+                    "depth_model": agent.cfg.depth.model,
+                    "depth_model_uses_ground_truth": bool(getattr(depth_model, "uses_ground_truth", False)),
+                    "motion_prior": agent.motion_prior_kind, "dataset": str(dataset_dir),
+                    "dataset_notes": list(seq.notes)})
+    (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))
+    return metrics
 
 
 class _Recorder:
@@ -194,7 +243,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     ``mapping.threaded`` the idle time between frames; metrics.json then says whether the agent
     kept up (``stream``: frames it finished after the next one was due, the largest lag).
     """
-    from cgsim.datasets import load_sequence, write_tum_trajectory
+    from cgsim.datasets import load_sequence
     from cgsim.models.depth import depth_model_from_config
 
     if stream_rate is not None and not (math.isfinite(stream_rate) and stream_rate > 0):
@@ -276,21 +325,12 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
             raise SlamRunStopped(f"stopped at frame 0 of {dataset_dir}, before any frame was "
                                  f"tracked: {_describe(stop)}") from stop
 
-    t, T_est = agent.trajectory
-    write_tum_trajectory(out / "trajectory.txt", t, T_est, header="cgsim SLAM estimate, T_world_cam, world = first camera")
-    tk, Tk = agent.keyframe_trajectory
-    write_tum_trajectory(out / "keyframes.txt", tk, Tk, header="cgsim SLAM keyframes, T_world_cam")
+    t, T_est = write_trajectories(out, agent)
     agent.gmap.to_ply(out / "map.ply")
 
     valid = np.asarray(seq.gt_valid[:n], dtype=bool)
     T_gt = np.asarray(seq.gt_poses[:n])
-    metrics: dict = {}
-    try:
-        metrics.update(evaluate_trajectory(T_est, T_gt, valid))
-    except Exception as e:  # evaluation must not lose the run's outputs
-        metrics.update({"ate_rmse_m": float("nan"), "ate_rmse_sim3_m": float("nan"), "ate_error": str(e)})
-    metrics.update(_render_metrics(agent))
-    metrics["imu_scale"] = _imu_scale(seq, t, T_est)
+    metrics = accuracy_metrics(seq, agent, t, T_est)
     metrics.update({
         "frames": n,
         # a run stopped early (a bad frame, an error, Ctrl-C): where, and why; the outputs

@@ -13,7 +13,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--key-file", required=True, help="mission key: hex text or raw bytes, >= 16 bytes")
     p.add_argument("--dataset", required=True, help="a TUM-format folder (cgsim's agent_<i>/)")
     p.add_argument("--agent-id", type=int, default=1, help="node id 0..31 (default 1)")
-    p.add_argument("--out", default=None, help="output folder (map.ply, collab.json, client_state.json)")
+    p.add_argument("--out", default=None,
+                   help="output folder: trajectory.txt and keyframes.txt (TUM, as cgsim slam writes them), "
+                        "metrics.json (ATE when the dataset has ground truth), map.ply, collab.json, "
+                        "client_state.json; `cgsim eval OUT` re-scores it")
     p.add_argument("--config", help="YAML file overriding SLAM parameters (see docs/slam.md)")
     p.add_argument("--depth-model", default=None, help="default: the config's depth.model (simulated)")
     p.add_argument("--encoder", default="vlad", help="keyframe encoder (cgsim.models.encoder)")
@@ -66,4 +69,9 @@ def run(args: argparse.Namespace) -> int:
         udp.close()
     print()
     print(json.dumps(summary, indent=2))
+    if out is not None:
+        m = json.loads((out / "metrics.json").read_text())
+        ate = m.get("ate_rmse_m")
+        print(f"ATE (SE(3)) {'n/a' if ate is None else f'{100 * ate:.2f} cm'}; outputs in {out} "
+              f"(`cgsim eval {out}` re-scores them)")
     return 0 if summary["uploaded"] else 1
