@@ -185,10 +185,12 @@ def _print_scores(args, m: dict) -> int:
 def format_scores(m: dict) -> str:
     """The text ``cgsim eval --trajectory`` / ``cgsim eval OUT`` prints: what was matched with what,
     then one row per alignment (cm), then the RPE."""
+    import numpy as np
+
     from cgsim.mission.report import fmt
 
-    def cm(v):
-        return fmt(None if v is None else 100.0 * v)
+    def cm(v):  # two decimals: a 5 cm target needs the tenths, and 3 significant digits print 11 cm as "11"
+        return "-" if v is None or not np.isfinite(v) else f"{100.0 * v:.2f}"
 
     a = m["association"]
     conv = f"; {m['groundtruth_converted']}" if m.get("groundtruth_converted") else ""
