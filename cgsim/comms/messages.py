@@ -674,6 +674,13 @@ class Bye:
         return cls(reason)
 
 
+# A Bye from the server to an agent ends that agent's session (docs/protocol.md, "Refusals").
+# Its reason is "<kind>: <one line for the user>", kind one of these, so a client can act on it.
+REFUSAL_ID_IN_USE = "id-in-use"
+REFUSAL_ID_STALE = "id-stale"
+REFUSAL_SUBMAP_CONFLICT = "submap-conflict"
+
+
 @register
 @dataclass(frozen=True, slots=True)
 class Heartbeat:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Callable, Hashable
 
 import numpy as np
 
@@ -222,6 +222,10 @@ class EndpointStats:
     rejected_malformed: int = 0
     rejected_fragment: int = 0
     misdirected: int = 0
+    rejected_sender: int = 0
+    """Authentic datagrams the receiver's ``sender_filter`` refused (the server: an agent id clash)."""
+    refused_messages: int = 0
+    """Complete messages the receiver's ``message_filter`` refused: never delivered, never acked complete."""
     messages_sent: int = 0
     messages_delivered: int = 0
     fragments_sent: int = 0
@@ -243,7 +247,7 @@ class EndpointStats:
     @property
     def rejected(self) -> int:
         return (self.rejected_integrity + self.rejected_auth + self.rejected_replay + self.rejected_malformed
-                + self.rejected_fragment + self.misdirected)
+                + self.rejected_fragment + self.misdirected + self.rejected_sender)
 
 
 class RttEstimator:
@@ -345,6 +349,15 @@ class ReliableEndpoint:
     initial_sequence / initial_message_id: where this node's counters start. A node that
     restarts during a mission must start above the values it used before (persist them, or
     derive them from a clock), or its peers' replay windows reject it as a replayer.
+
+    Two optional receive-side policies (attributes, None by default; the server sets them):
+    ``sender_filter(sender, address, now, fresh) -> bool`` is asked about every authentic
+    datagram addressed to this node, before the replay window moves and before ``address`` is
+    registered for ``sender`` (``fresh``: the window would accept it); False drops it
+    (``rejected_sender``). ``message_filter(received, payload) -> bool`` is asked about every
+    complete message before it is delivered; False drops it and this endpoint never reports
+    it complete (no completing Ack, also not to a later query or retransmission), so the
+    sender cannot mistake it for delivered (``refused_messages``).
     """
 
     def __init__(self, node_id: int, channel: Channel, key: bytes, clock: Clock, *,
@@ -374,6 +387,9 @@ class ReliableEndpoint:
         self._tokens_at: float | None = None
         self._next_expire = -math.inf
         self.last_heard: dict[int, float] = {}
+        self.sender_filter: Callable[[int, Hashable, float, bool], bool] | None = None
+        self.message_filter: Callable[[Received, bytes], bool] | None = None
+        self._refused: OrderedDict[tuple[int, int], None] = OrderedDict()  # (sender, message id), newest last
 
     # -- sending ------------------------------------------------------------------------------
     @property
@@ -481,21 +497,39 @@ class ReliableEndpoint:
         self._next_message_id = (mid + 1) & 0xFFFFFFFF
         return mid
 
-    def _emit(self, dst: int, msg_type: int, flags: int, mid: int, idx: int, count: int, payload: bytes) -> None:
+    def _emit(self, dst: int, msg_type: int, flags: int, mid: int, idx: int, count: int, payload: bytes, *,
+              address: Hashable | None = None) -> None:
         if self._seq > 0xFFFFFFFF:
             # A wrapped sequence would look like a replay to every peer: rekey the mission first.
             raise RuntimeError("sequence numbers exhausted; start a new mission key")
         header = PacketHeader(self.node_id, dst, msg_type, flags, self._seq, mid, idx, count)
         self._seq += 1
         datagram = self.codec.seal(header, payload)
-        self.channel.send(datagram, dst)
+        if address is None:
+            self.channel.send(datagram, dst)
+        else:
+            self.channel.send_to(datagram, address)
         self.stats.datagrams_sent += 1
-        if self._cc_on and dst != BROADCAST_ID:
+        if self._cc_on and dst != BROADCAST_ID and address is None:
             # everything to the peer uses its path
             self._cc_for(dst).charge(self.clock(), len(datagram), self._poll_gap)
         by_type = self.stats.bytes_sent_by_type
         name = _TYPE_NAMES.get(msg_type, str(msg_type))
         by_type[name] = by_type.get(name, 0) + len(datagram)
+
+    def send_to_address(self, message, dst: int, address: Hashable) -> bool:
+        """Send an unreliable ``message`` for node ``dst`` to ``address``, not to the address
+        registered for ``dst``: how the server answers a second process that claims a live
+        agent's id (the registered address is the other one's). Needs a channel with
+        ``send_to(datagram, address)`` (UdpEndpoint); returns False, sending nothing, without one."""
+        if getattr(self.channel, "send_to", None) is None:
+            return False
+        msg_type, payload = encode_message(message)
+        if len(payload) > self.config.max_fragment_payload:
+            raise ValueError(f"message: {len(payload)} bytes do not fit one datagram")
+        self.stats.messages_sent += 1
+        self._emit(dst, msg_type, 0, self._allocate_message_id(), 0, 1, payload, address=address)
+        return True
 
     def _send_control(self, message, dst: int) -> None:
         msg_type, payload = encode_message(message)
@@ -546,7 +580,15 @@ class ReliableEndpoint:
             window = self._windows[h.sender] = ReplayWindow(self.config.replay_window)
         try:
             window.check(h.sequence)
+            fresh = True
         except ReplayError:
+            fresh = False
+        # The sender filter sees replays too: a second process with the same id starts behind
+        # the first one's sequence numbers, and that is what it is there to notice.
+        if self.sender_filter is not None and not self.sender_filter(h.sender, addr, now, fresh):
+            self.stats.rejected_sender += 1
+            return
+        if not fresh:
             self.stats.rejected_replay += 1
             return
         window.accept(h.sequence)
@@ -569,8 +611,18 @@ class ReliableEndpoint:
         except ProtocolError:
             self.stats.rejected_malformed += 1
             return
+        rec = Received(h.sender, msg, h.message_id, h.dst == BROADCAST_ID)
+        if self.message_filter is not None and not self.message_filter(rec, payload):
+            key = (h.sender, h.message_id)
+            self._refused[key] = None
+            self._refused.move_to_end(key)
+            while len(self._refused) > 4096:
+                self._refused.popitem(last=False)
+            acks_due.pop(key, None)
+            self.stats.refused_messages += 1
+            return
         self.stats.messages_delivered += 1
-        out.append(Received(h.sender, msg, h.message_id, h.dst == BROADCAST_ID))
+        out.append(rec)
 
     def _handle_control(self, h: PacketHeader, payload: bytes, now: float) -> None:
         if h.fragment_count != 1:
@@ -592,6 +644,8 @@ class ReliableEndpoint:
         self._send_acks(h.sender, msg.message_id, full=True, count=msg.fragment_count)
 
     def _send_acks(self, sender: int, mid: int, *, full: bool, count: int | None = None) -> None:
+        if (sender, mid) in self._refused:
+            return  # the application refused it: never say "complete", nor anything that leads there
         st = self.reassembler.status(sender, mid)
         if st is None:
             if count is None:

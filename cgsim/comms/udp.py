@@ -75,6 +75,17 @@ class UdpEndpoint:
             except OSError:
                 self.stats.dropped["send_error"] += 1
 
+    def send_to(self, datagram: bytes, address: Hashable) -> None:
+        """Send to an explicit (host, port), whoever is registered for its node (best effort, as send)."""
+        self.stats.packets_sent += 1
+        self.stats.bytes_sent += len(datagram)
+        try:
+            self._sock.sendto(datagram, tuple(address)[:2])
+        except BlockingIOError:
+            self.stats.dropped["send_buffer_full"] += 1
+        except OSError:
+            self.stats.dropped["send_error"] += 1
+
     def poll(self, now: float) -> list[tuple[Hashable, bytes]]:
         """All datagrams waiting in the socket (at most ``max_batch``); ``now`` is unused."""
         out = []

@@ -239,3 +239,46 @@ def test_a_sender_keeps_few_multifragment_transfers_on_the_wire_per_peer():
     assert sorted(r.message.keyframe_id for n, r in got if n == SERVER_ID) == list(range(10))
     assert all(agent.transfer_status(m, SERVER_ID).state == "done" for m in mids)
     assert server.reassembler.stats.messages_evicted == 0
+
+
+def test_a_refused_message_is_never_reported_complete_not_even_to_a_query():
+    """message_filter: the receiver drops a complete message; its sender must not take it for
+    delivered (the server refusing a conflicting submap relies on this)."""
+    clock, net, rec, agent, server = setup(LinkConfig(latency_s=0.01))
+    seen = []
+    server.message_filter = lambda r, payload: seen.append((r.src, len(payload))) or False
+    msg = submap(20_000)
+    mid = agent.send(msg, SERVER_ID)
+    got = run_until(clock, [agent, server], lambda g: False, max_time=3.0)
+    assert seen == [(1, len(msg.encode()))] and not [r for n, r in got if n == SERVER_ID]
+    assert server.stats.refused_messages == 1
+    assert agent.transfer_status(mid, SERVER_ID).state != "done"
+    agent.cancel(mid, SERVER_ID)
+    mid2 = agent.send(msg, SERVER_ID, message_id=mid, resume=True)  # asks what the server holds
+    run_until(clock, [agent, server], lambda g: False, max_time=6.0)
+    assert agent.transfer_status(mid2, SERVER_ID).state != "done"
+    # other messages pass
+    server.message_filter = lambda r, payload: True
+    ok = agent.send(Bye("x"), SERVER_ID)
+    got = run_until(clock, [agent, server], lambda g: agent.transfer_status(ok, SERVER_ID).state == "done",
+                    max_time=9.0)
+    assert [r.message for n, r in got if n == SERVER_ID] == [Bye("x")]
+
+
+def test_a_sender_filter_sees_replays_and_a_refused_datagram_moves_nothing():
+    clock, net, rec, agent, server = setup(LinkConfig(latency_s=0.01))
+    calls = []
+    verdict = {"ok": False}
+    server.sender_filter = lambda s, addr, now, fresh: calls.append((s, addr, fresh)) or verdict["ok"]
+    agent.send(Heartbeat(1.0), SERVER_ID)
+    run_until(clock, [agent, server], lambda g: False, max_time=0.1)
+    assert calls == [(1, 1, True)] and server.stats.rejected_sender == 1
+    assert 1 not in server.last_heard  # refused before anything was learnt from it
+    verdict["ok"] = True
+    h, datagram = rec.sent[-1]
+    net.endpoint(1).send(datagram, SERVER_ID)  # the same datagram again: the window never moved
+    got = run_until(clock, [agent, server], lambda g: g, max_time=0.2)
+    assert [r.message for n, r in got] == [Heartbeat(1.0)] and calls[-1][2] is True
+    net.endpoint(1).send(datagram, SERVER_ID)  # now it is a replay, and the filter is told so
+    run_until(clock, [agent, server], lambda g: False, max_time=0.3)
+    assert calls[-1][2] is False and server.stats.rejected_replay == 1

@@ -5,7 +5,7 @@ import time
 import numpy as np
 import pytest
 
-from cgsim.comms import SERVER_ID, Heartbeat, Init, PoseUpdate, ReliableEndpoint, Submap, UdpEndpoint
+from cgsim.comms import SERVER_ID, Heartbeat, Init, PacketCodec, PoseUpdate, ReliableEndpoint, Submap, UdpEndpoint
 from cgsim.types import CameraIntrinsics
 
 KEY = b"udp-test-mission-key-0123456789"
@@ -57,3 +57,17 @@ def test_loopback_2mb_reliable_transfer(pair):
     got = pump([agent, server], lambda g: agent.pending_transfers == 0, timeout_s=30.0)
     assert agent.transfer_status(mid, SERVER_ID).state == "done"
     assert [r.message.gaussians == blob for n, r in got if n == SERVER_ID] == [True]
+
+
+def test_send_to_address_reaches_a_socket_the_node_is_not_registered_at(pair):
+    agent, server, agent_sock, server_sock = pair
+    with UdpEndpoint() as other:
+        assert server.send_to_address(Heartbeat(7.0), 1, other.address)
+        deadline = time.monotonic() + 5.0
+        data = []
+        while not data and time.monotonic() < deadline:
+            data = other.poll(0.0)
+            time.sleep(0.001)
+    assert len(data) == 1 and data[0][0] == server_sock.address
+    h = PacketCodec(KEY).open(data[0][1]).header
+    assert (h.sender, h.dst, h.msg_type) == (SERVER_ID, 1, Heartbeat.TYPE_ID)
