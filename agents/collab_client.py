@@ -5,7 +5,10 @@
 the end the submap, reliable and *resumable*: the upload's message id is persisted in
 ``state_path`` so that a restarted agent continues the same transfer (the server answers the
 TransferQuery with the fragments it holds) instead of starting from zero. Encodings relayed by
-the server (other agents' keyframes) come back from :meth:`CollabClient.step`.
+the server (other agents' keyframes) come back from :meth:`CollabClient.step`. A Bye from the
+server ends the session (another live agent has this id, this id's counters are ahead of this
+process, or the server holds other bytes for this submap; docs/protocol.md, "Refusals"):
+step() raises :class:`ServerRefusedError` and no upload counts as done.
 
 :class:`DynamicKeyframing` is the paper's densification policy (sec. 3.3): incoming encodings
 are matched against the agent's own recent frames (and each new frame against all incoming
@@ -56,7 +59,21 @@ from cgsim.types import CameraIntrinsics
 log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_MATCH_THRESHOLD", "DEFAULT_STRONG_THRESHOLD", "CollabClient", "ClientState", "make_agent_endpoint", "DynamicKeyframing", "KeyframeAdvice",
-           "apply_advice", "build_submap_message", "pose_to_wire", "run_collab_agent"]
+           "ServerRefusedError", "apply_advice", "build_submap_message", "pose_to_wire", "run_collab_agent"]
+
+
+class ServerRefusedError(RuntimeError):
+    """The server ended this agent's session with a Bye. ``kind``: cgsim.comms.REFUSAL_ID_IN_USE
+    (another live agent uses this id), REFUSAL_ID_STALE (this id was used earlier in the mission
+    and this process's sequence numbers are behind), REFUSAL_SUBMAP_CONFLICT (the server holds
+    other bytes for this agent's submap) or whatever a newer server says; ``detail``: its line
+    for the user."""
+
+    def __init__(self, reason: str) -> None:
+        kind, sep, detail = reason.partition(": ")
+        self.reason = reason
+        self.kind, self.detail = (kind, detail) if sep else ("", reason)
+        super().__init__(self.detail or "the server ended the session without a reason")
 
 
 # --------------------------------------------------------------------------------------------
@@ -111,10 +128,23 @@ class ClientState:
 
 
 def make_agent_endpoint(agent_id: int, channel, key: bytes, clock, *, state_path: str | Path | None = None,
-                        config: ReliableConfig | None = None) -> ReliableEndpoint:
+                        config: ReliableConfig | None = None, random_message_ids: bool = False) -> ReliableEndpoint:
     """An agent's ReliableEndpoint whose counters start above those of any previous run
-    recorded in ``state_path`` (pass the same path to :class:`CollabClient`)."""
-    seq, mid = ClientState(state_path).initial()
+    recorded in ``state_path`` (pass the same path to :class:`CollabClient`).
+
+    random_message_ids: with nothing recorded, start the message ids at a random point of
+    [0, 2^31) instead of 0 (separate processes: ``cgsim agent``). The server knows a transfer by
+    (agent id, message id, fragment count) and remembers completed ones, so a second process
+    started on the same agent id from 0 would be told "complete" for the first one's messages
+    of the same size, a submap included, until the server notices the clash and refuses it.
+    Sequence numbers still start at 0: a random start could jump the server's replay window
+    past the other process and lock *it* out."""
+    state = ClientState(state_path)
+    seq, mid = state.initial()
+    if random_message_ids and state.mid_ceiling == 0:
+        import secrets
+
+        mid = secrets.randbelow(1 << 31)  # leaves 2^31 ids before the 32-bit counter wraps
     return ReliableEndpoint(agent_id, channel, key, clock, config=config, initial_sequence=seq,
                             initial_message_id=mid)
 
@@ -170,6 +200,7 @@ class CollabClient:
         self.encodings_sent = 0
         self.poses_sent = 0  # PoseUpdates handed to the endpoint (unreliable: the link may lose some)
         self.dropped_queued = 0
+        self.refused: str | None = None  # the reason of the server's Bye, once it ended the session
         self.state.check(*_counters(endpoint))
 
     # -- sending ---------------------------------------------------------------------------------
@@ -233,8 +264,11 @@ class CollabClient:
         return None if mid is None else self.endpoint.transfer_status(mid, self.server_id)
 
     def upload_done(self, submap_id: int) -> bool:
+        """True once the server reported *this* upload (its message id and fragment count) complete.
+        A server refuses a submap it holds other bytes for by never reporting it complete; and
+        after the server ended the session (``refused``) nothing counts as uploaded."""
         st = self.upload_status(submap_id)
-        done = st is not None and st.state == "done"
+        done = st is not None and st.state == "done" and self.refused is None
         if done and str(int(submap_id)) in self.state.uploads:
             del self.state.uploads[str(int(submap_id))]
             self.state.save()
@@ -254,7 +288,11 @@ class CollabClient:
 
     # -- the loop --------------------------------------------------------------------------------
     def step(self) -> list[KeyframeEncoding]:
-        """Poll the endpoint, send what is due; returns remote encodings that are new."""
+        """Poll the endpoint, send what is due; returns remote encodings that are new.
+
+        Raises ServerRefusedError once the server ended the session (and on every call after)."""
+        if self.refused is not None:
+            raise ServerRefusedError(self.refused)
         ep = self.endpoint
         now = self.clock()
         new: list[KeyframeEncoding] = []
@@ -268,6 +306,13 @@ class CollabClient:
                 # The server relays encodings only to agents it has registered: our Init
                 # arrived even if its Ack is still lost (at 50 % loss that can take seconds).
                 self.registered = self.registered or self._init_mid is not None
+            elif isinstance(m, Bye) and r.src == self.server_id:
+                self.refused = m.reason or "the server ended the session"
+        if self.refused is not None:
+            log.info("agent %d: the server ended the session: %s", self.agent_id, self.refused)
+            for mid in list(self.uploads.values()):
+                ep.cancel(mid, self.server_id)  # nothing more to send: the caller is told to stop
+            raise ServerRefusedError(self.refused)
         if self._init_mid is not None and not self.registered:
             st = ep.transfer_status(self._init_mid, self.server_id)
             if st is not None and st.state == "done":

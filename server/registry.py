@@ -6,19 +6,25 @@ Liveness comes from the endpoint's ``last_heard`` (any authenticated datagram co
 heartbeats included): an agent silent for ``liveness_timeout_s`` is ``silent`` and receives no
 broadcasts until it is heard again; ``Bye`` makes it ``left`` until its next Init.
 A second Init from a known id is a reconnect (a restarted agent): counted, intrinsics updated.
+
+:class:`AddressBinding` decides which source address speaks for an id, and notices two live
+processes that claim the same one (an id clash, e.g. two ``cgsim agent`` left on the default
+``--agent-id``) without mistaking a restart or a reconnect from a new port for one.
 """
 
 from __future__ import annotations
 
 import logging
+from collections import OrderedDict
 from dataclasses import dataclass, field
+from typing import Hashable
 
 from cgsim.comms import Init
 from cgsim.types import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 
-__all__ = ["AgentRecord", "AgentRegistry", "ACTIVE", "SILENT", "LEFT"]
+__all__ = ["AgentRecord", "AgentRegistry", "ACTIVE", "SILENT", "LEFT", "AddressBinding", "IdClash"]
 
 ACTIVE, SILENT, LEFT = "active", "silent", "left"
 
@@ -139,3 +145,153 @@ class AgentRegistry:
             rec = AgentRecord.from_dict(v)
             reg.agents[rec.node_id] = rec
         return reg
+
+
+# --------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class IdClash:
+    """A second process claims agent id ``node_id``: ``incumbent`` keeps it, ``newcomer`` is
+    refused. live: the incumbent is alive (two agents at once); False: it is gone, but the
+    newcomer's sequence numbers are behind those the id already used, so every datagram it
+    sends is a replay (it started afresh on an id used earlier in the mission). ``at``:
+    seconds of the server's clock when it was noticed."""
+
+    node_id: int
+    incumbent: Hashable
+    newcomer: Hashable
+    at: float
+    live: bool = True
+
+
+class _Bound:
+    __slots__ = ("addr", "heard", "since", "prev", "prev_left", "pending")
+
+    def __init__(self, addr: Hashable, now: float) -> None:
+        self.addr, self.heard, self.since = addr, now, now
+        self.prev: Hashable | None = None  # the address that held the id before the last takeover
+        self.prev_left = False  # ... and had said Bye: its last datagrams are no sign of a clash
+        self.pending: dict[Hashable, float] = {}  # new address -> first datagram, while held
+
+
+class AddressBinding:
+    """Which source address speaks for each agent id, and who else claims it.
+
+    The mission key proves that a datagram comes from *a* key holder; the header's sender id
+    is whatever that process was told to use, and nothing on the wire names the process. Two
+    processes with one id look like one agent whose address flips back and forth. What tells
+    them apart from a restart or a reconnect from a new port is that both keep talking: a
+    process that moved never sends from its old address again. Per agent id, for each
+    authentic datagram (:meth:`check`):
+
+    - the first address heard is bound to the id, and the bound address is always accepted;
+    - a new address while the id is live (its agent registered and active, or the bound
+      address heard within ``handover_s``) is held: its datagrams are dropped for up to
+      ``handover_s``. If the bound address sends a fresh datagram (not a replay) more than
+      ``grace_s`` after the newcomer's first one, both are alive: a clash, the newcomer is
+      refused. Otherwise the agent has moved and the new address takes the id over (a
+      restart costs ``handover_s``). ``grace_s`` covers datagrams a dying process sent just
+      before it stopped that arrive late;
+    - a new address while the id is not live (Bye, silent, never registered) takes it at once;
+    - a new address about to take the id over whose datagram is a replay is refused instead
+      (``IdClash.live`` False): it is behind the sequence numbers the id already used, so the
+      replay window would drop everything it sends (a restart without its state file, or a
+      second agent on an id that another one used and left);
+    - any datagram from the address that held the id before a takeover, more than ``grace_s``
+      later, is a clash too (the old holder's link was only lossy for a while): it
+      gets the id back and the one that took over is refused. Not if the old holder had said
+      Bye: its last datagrams (acks, heartbeats) are dropped;
+    - a refused address is dropped until it has been quiet for ``forget_s``.
+
+    What a newcomer that took over the id sent before the old holder spoke again (its Init,
+    encodings) is kept: that takes a holder silent for ``handover_s`` while it is alive.
+    Clashes to tell the newcomer about (new ones, and a repeat at most every ``retell_s`` while
+    it keeps sending) are collected for :meth:`take_refusals`.
+    """
+
+    def __init__(self, handover_s: float = 2.0, *, grace_s: float | None = None, forget_s: float = 10.0,
+                 retell_s: float = 1.0, max_refused: int = 1024) -> None:
+        if not handover_s > 0 or not forget_s > 0:
+            raise ValueError(f"handover_s, forget_s: expected > 0, got {handover_s}, {forget_s}")
+        self.handover_s = float(handover_s)
+        self.grace_s = min(0.5, handover_s / 4) if grace_s is None else float(grace_s)
+        self.forget_s, self.retell_s, self.max_refused = float(forget_s), float(retell_s), int(max_refused)
+        self._bound: dict[int, _Bound] = {}
+        # (id, refused address) -> [clash, last heard, last told], least recently heard first
+        self._refused: OrderedDict[tuple[int, Hashable], list] = OrderedDict()
+        self._tell: list[tuple[IdClash, bool]] = []
+
+    def address(self, node_id: int) -> Hashable | None:
+        """The address bound to ``node_id`` (None before its first datagram)."""
+        b = self._bound.get(node_id)
+        return None if b is None else b.addr
+
+    def check(self, node_id: int, addr: Hashable, now: float, fresh: bool, state: str | None) -> str:
+        """One authentic datagram from ``addr`` claiming ``node_id``; ``fresh``: not a replay;
+        ``state``: the id's registry state (None: not registered). Returns "ok" (accept),
+        "held" (a new address on probation, or a stray of an old holder) or "refused"."""
+        r = self._refused.get((node_id, addr))
+        if r is not None:
+            r[1] = now
+            self._refused.move_to_end((node_id, addr))
+            if now - r[2] >= self.retell_s:
+                r[2] = now
+                self._tell.append((r[0], False))
+            return "refused"
+        b = self._bound.get(node_id)
+        if b is None:
+            self._bound[node_id] = _Bound(addr, now)
+            return "ok"
+        if addr == b.addr:
+            if fresh:
+                b.heard = now
+                for new, t0 in list(b.pending.items()):
+                    if now - t0 > self.grace_s:  # the holder is alive while a newcomer waits
+                        del b.pending[new]
+                        self._clash(node_id, addr, new, now)
+            return "ok"
+        if addr == b.prev:
+            # Replays count here: the one that took over may have run the sequence numbers ahead.
+            if not b.prev_left and now - b.since > self.grace_s:
+                newcomer = b.addr  # the old holder is alive: it keeps the id
+                b.addr, b.heard, b.since, b.prev, b.pending = addr, now, now, None, {}
+                self._clash(node_id, addr, newcomer, now)
+                return "ok"
+            return "held"
+        live = state != LEFT and (state == ACTIVE or now - b.heard < self.handover_s)
+        if live:
+            t0 = b.pending.setdefault(addr, now)
+            if now - t0 < self.handover_s:
+                return "held"
+            del b.pending[addr]
+        if not fresh:  # it could take the id over, but the replay window would drop all it sends
+            self._clash(node_id, b.addr, addr, now, live=False)
+            return "refused"
+        log.info("agent %d moved from %s to %s", node_id, b.addr, addr)
+        b.prev, b.prev_left = b.addr, state == LEFT
+        b.addr, b.heard, b.since, b.pending = addr, now, now, {}
+        return "ok"
+
+    def _clash(self, node_id: int, incumbent: Hashable, newcomer: Hashable, now: float, live: bool = True) -> None:
+        c = IdClash(node_id, incumbent, newcomer, now, live)
+        self._refused[(node_id, newcomer)] = [c, now, now]
+        while len(self._refused) > self.max_refused:
+            self._refused.popitem(last=False)
+        self._tell.append((c, True))
+
+    def take_refusals(self) -> list[tuple[IdClash, bool]]:
+        """Refusals to send since the last call: (clash, whether it is new)."""
+        out, self._tell = self._tell, []
+        return out
+
+    def expire(self, now: float) -> None:
+        """Forget refused addresses quiet for ``forget_s`` (their process gave up)."""
+        while self._refused:
+            key, r = next(iter(self._refused.items()))
+            if now - r[1] < self.forget_s:
+                break
+            del self._refused[key]
+
+    @property
+    def refused(self) -> list[IdClash]:
+        """The clashes whose newcomer is still refused."""
+        return [r[0] for r in self._refused.values()]

@@ -27,6 +27,7 @@ import logging
 import queue
 import threading
 import time
+import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +44,9 @@ from cgsim.comms import (
     Init,
     KeyframeEncoding,
     PoseUpdate,
+    REFUSAL_ID_IN_USE,
+    REFUSAL_ID_STALE,
+    REFUSAL_SUBMAP_CONFLICT,
     SERVER_ID,
     QueueFullError,
     Received,
@@ -54,7 +58,7 @@ from cgsim.comms.codec import OVERHEAD, MAX_PAYLOAD
 
 from .encoding_cache import EncodingCache
 from .guard import Guard, GuardConfig, GuardedChannel
-from .registry import LEFT, AgentRegistry
+from .registry import LEFT, AddressBinding, AgentRegistry, IdClash
 from .store import (
     CounterReservation,
     EncodingLog,
@@ -91,6 +95,10 @@ class ServerConfig:
     """How long a partial upload is kept for its sender to resume it (also across restarts)."""
     pre_init_buffer: int = 32
     """Messages kept from an agent whose Init has not arrived yet (reordering under loss)."""
+    id_handover_s: float = 2.0
+    """A live agent's id heard from a new address is held this long: if the old address speaks
+    meanwhile, two processes share the id (a clash; the newcomer is refused), else the agent
+    moved (a restart, a new port) and the new address takes over (server.registry.AddressBinding)."""
     merge_in_background: bool = True
     """Run the merge stage in a worker thread (alignment takes seconds; the network must not wait)."""
     remerge_on_restart: bool = True
@@ -101,7 +109,8 @@ class ServerConfig:
     """Flood protection (server.guard)."""
 
     def __post_init__(self) -> None:
-        for name in ("liveness_timeout_s", "status_interval_s", "flush_interval_s", "partial_timeout_s"):
+        for name in ("liveness_timeout_s", "status_interval_s", "flush_interval_s", "partial_timeout_s",
+                     "id_handover_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"ServerConfig.{name}: expected > 0, got {getattr(self, name)!r}")
         if self.max_inflight_per_agent < 1 or self.pre_init_buffer < 0 or self.transfer_headroom < 0:
@@ -303,6 +312,18 @@ class _MergeRunner:
             self._t = None
 
 
+def _bye(reason: str) -> Bye:
+    """A Bye whose reason fits its str8 (255 bytes; a long host name must not make it fail)."""
+    return Bye(reason.encode()[:255].decode(errors="ignore"))
+
+
+def _address_text(addr) -> str:
+    """(host, port) as host:port; anything else (a simulated node id) as it prints."""
+    if isinstance(addr, tuple) and len(addr) >= 2:
+        return f"{addr[0]}:{addr[1]}"
+    return str(addr)
+
+
 def _encoding_wire_bytes(msg: KeyframeEncoding) -> int:
     d = int(msg.descriptor.shape[0])
     n = 16 + (2 * d if msg.quantization == "float16" else d + 4)
@@ -345,6 +366,13 @@ class CollabServer:
         self._enc_log: EncodingLog | None = None
         self._reservation: CounterReservation | None = None
         self.submaps: dict[tuple[int, int], int] = {}  # (agent, submap id) -> payload bytes
+        self._submap_crc: dict[tuple[int, int], int] = {}  # ... -> CRC-32 of the payload
+        self._conflicts: set[tuple[int, int, int]] = set()  # (agent, submap id, CRC) refused (one per distinct upload)
+        self.addresses = AddressBinding(config.id_handover_s, forget_s=config.liveness_timeout_s)
+        self.id_clashes: list[IdClash] = []  # every clash noticed, oldest first (at most 1000)
+        self._refusals: list[tuple[int, str]] = []  # (agent, Bye reason) to send after this poll
+        endpoint.sender_filter = self._check_sender
+        endpoint.message_filter = self._accept_message
         now = self.clock()
         self._next_flush = now + config.flush_interval_s
         self._next_status = now
@@ -381,7 +409,9 @@ class CollabServer:
                 log.error("%s", exc)
                 self.guard.count("store_unreadable")
                 continue
-            self.submaps[(agent, sid)] = len(msg.encode())
+            payload = msg.encode()
+            self.submaps[(agent, sid)] = len(payload)
+            self._submap_crc[(agent, sid)] = zlib.crc32(payload)
             rec = self.registry.get(agent)
             if rec is not None and sid not in rec.submaps:
                 rec.submaps.append(sid)
@@ -439,6 +469,10 @@ class CollabServer:
             self._dispatch(r, now)
         self.stats.handle_seconds += time.perf_counter() - t0
         try:
+            self._send_refusals()
+        except Exception as exc:
+            self.guard.handler_failed("refusal", exc)
+        try:
             if now >= self._next_liveness:
                 self._liveness(now)
                 self._next_liveness = now + min(0.5, self.config.liveness_timeout_s / 4)
@@ -462,6 +496,72 @@ class CollabServer:
             n = self.step()
             if n == 0:
                 wait(idle_s)
+
+    # -- who may speak for an id ---------------------------------------------------------------
+    def _check_sender(self, sender: int, addr, now: float, fresh: bool) -> bool:
+        """The endpoint's sender filter: every authentic datagram, before the replay window."""
+        rec = self.registry.get(sender)
+        verdict = self.addresses.check(sender, addr, now, fresh, None if rec is None else rec.state)
+        if verdict == "ok":
+            return True
+        # counted here, not through guard.count: that logs each kind's first drop, and a clash
+        # is logged once, with both addresses, in _send_refusals
+        self.guard.counters["dropped_id_clash" if verdict == "refused" else "held_id_handover"] += 1
+        return False
+
+    def _send_refusals(self) -> None:
+        """Tell refused newcomers (at their own address) and agents whose submap was refused."""
+        for clash, new in self.addresses.take_refusals():
+            n, who = clash.node_id, _address_text(clash.incumbent)
+            if clash.live:
+                reason = f"{REFUSAL_ID_IN_USE}: agent id {n} is already in use by another live agent at {who}"
+            else:
+                reason = (f"{REFUSAL_ID_STALE}: agent id {n} was used earlier in this mission (last from {who}) and "
+                          f"this agent's sequence numbers are behind that one's: the server takes every packet "
+                          f"for a replay")
+            if new:
+                self.guard.counters["agent_id_clash" if clash.live else "agent_id_stale"] += 1
+                self.id_clashes = self.id_clashes[-999:] + [clash]
+                log.warning("agent id %d from %s refused: %s", n, _address_text(clash.newcomer),
+                            reason.split(": ", 1)[1])
+            # Unreliable, to the newcomer's address (the id's replies go to the incumbent); lost
+            # ones are repeated while the newcomer keeps sending (AddressBinding.retell_s).
+            self.endpoint.send_to_address(_bye(reason), clash.node_id, clash.newcomer)
+        refusals, self._refusals = self._refusals, []
+        for agent, reason in refusals:
+            try:
+                self.endpoint.send(_bye(reason), agent)
+            except QueueFullError:
+                self.guard.count("refusal_not_sent", detail=f"agent {agent}: {reason}")
+
+    def _accept_message(self, r: Received, payload: bytes) -> bool:
+        """The endpoint's message filter: a Submap whose (agent, submap id) is already stored with
+        other bytes is refused, so its sender never sees it complete (it would think it uploaded)."""
+        m = r.message
+        if not isinstance(m, Submap):
+            return True
+        key = (r.src, int(m.submap_id))
+        if key not in self.submaps or self._same_submap(key, payload):
+            return True
+        self._submap_conflict(r.src, m, payload)
+        return False
+
+    def _same_submap(self, key: tuple[int, int], payload: bytes) -> bool:
+        return self.submaps.get(key) == len(payload) and self._submap_crc.get(key) == zlib.crc32(payload)
+
+    def _submap_conflict(self, src: int, m: Submap, payload: bytes) -> None:
+        sid = int(m.submap_id)
+        reason = (f"{REFUSAL_SUBMAP_CONFLICT}: submap {sid} of agent {src} differs from the one this server "
+                  f"already stored ({self.submaps[(src, sid)]} B, this one {len(payload)} B); not stored")
+        self._refusals.append((src, reason))
+        seen = (src, sid, zlib.crc32(payload))
+        if seen in self._conflicts:
+            return  # a retransmission of a refused upload: told again, counted and kept once
+        self._conflicts.add(seen)
+        self.guard.counters["submap_conflict"] += 1
+        log.warning("%s", reason.split(": ", 1)[1])
+        if self.store is not None:
+            self.store.put_rejected(src, sid, payload, reason)
 
     # -- handlers ------------------------------------------------------------------------------
     def _dispatch(self, r: Received, now: float) -> None:
@@ -546,16 +646,23 @@ class CollabServer:
         if m.agent_id != src:
             self.guard.count("submap_agent_mismatch", detail=f"node {src} sent a submap labelled agent {m.agent_id}")
         key = (src, sid)
-        if key in self.submaps:
-            self.stats.submaps_duplicate += 1
-            return
         payload = m.encode()
+        if key in self.submaps:
+            # The same bytes again (a resumed upload the server had finished): nothing to do.
+            # Other bytes got past the message filter in the same poll as the first: refused now.
+            if self._same_submap(key, payload):
+                self.stats.submaps_duplicate += 1
+            else:
+                self._submap_conflict(src, m, payload)
+            return
         if self.store is not None:
             self.store.put(src, sid, payload)
         self.submaps[key] = len(payload)
+        self._submap_crc[key] = zlib.crc32(payload)
         self.stats.submaps_received += 1
         if not self._decode_and_merge(src, m, payload):
             self.submaps.pop(key, None)
+            self._submap_crc.pop(key, None)
             if self.store is not None:
                 self.store.path(src, sid).unlink(missing_ok=True)
             return
@@ -623,6 +730,7 @@ class CollabServer:
             self.cache.failed(dst, mid)
 
     def _liveness(self, now: float) -> None:
+        self.addresses.expire(now)
         silent, back = self.registry.update_liveness(self.endpoint.last_heard, now)
         for nid in silent:
             self._drop_inflight(nid)  # stop probing a dead path; everything is retried on return

@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     state = None if out is None else out / "client_state.json"
     udp = UdpEndpoint(peers={SERVER_ID: (host, port)})
     try:
-        ep = make_agent_endpoint(args.agent_id, udp, key, time.monotonic, state_path=state)
+        ep = make_agent_endpoint(args.agent_id, udp, key, time.monotonic, state_path=state, random_message_ids=True)
         client = CollabClient(args.agent_id, ep, state_path=state)
         config = SlamConfig.from_yaml(args.config) if args.config else SlamConfig()
         summary = run_collab_agent(args.dataset, client, out, config=config, depth_model=args.depth_model,
