@@ -37,6 +37,7 @@ import zlib
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -172,11 +173,15 @@ class CollabClient:
     ReliableEndpoint (see :func:`make_agent_endpoint`). server_id: the server node (SERVER_ID, 32).
     state_path: JSON file for counters and resumable uploads (None: no restart support).
     heartbeat_interval_s: unreliable Heartbeat period (seconds of the endpoint's clock).
+    connect_timeout_s: if no authenticated datagram came from the server this long after the
+    Init, ``on_no_reply(seconds)`` is called once (without one: a log warning). None (the
+    default, as in-process missions want): never.
     """
 
     def __init__(self, agent_id: int, endpoint: ReliableEndpoint, server_id: int = SERVER_ID, *,
                  state_path: str | Path | None = None, heartbeat_interval_s: float = 1.0,
-                 max_queued: int = 10000) -> None:
+                 max_queued: int = 10000, connect_timeout_s: float | None = None,
+                 on_no_reply: Callable[[float], None] | None = None) -> None:
         if endpoint.node_id != agent_id:
             raise ValueError(f"agent_id {agent_id} does not match endpoint.node_id {endpoint.node_id}")
         if not MIN_AGENT_ID <= agent_id <= MAX_AGENT_ID:
@@ -200,6 +205,10 @@ class CollabClient:
         self.encodings_sent = 0
         self.poses_sent = 0  # PoseUpdates handed to the endpoint (unreliable: the link may lose some)
         self.dropped_queued = 0
+        self.connect_timeout_s = connect_timeout_s
+        self.on_no_reply = on_no_reply
+        self._init_at: float | None = None
+        self._no_reply_told = False
         self.refused: str | None = None  # the reason of the server's Bye, once it ended the session
         self.state.check(*_counters(endpoint))
 
@@ -209,8 +218,15 @@ class CollabClient:
         """Send Init (reliable). Other messages wait until the server acknowledged it."""
         self._init = Init(name, intrinsics, bool(has_imu), software_version)
         self._init_mid = self.endpoint.send(self._init, self.server_id)
+        if self._init_at is None:
+            self._init_at = self.clock()
         self.registered = False
         return self._init_mid
+
+    @property
+    def server_heard(self) -> bool:
+        """Whether any authenticated datagram came from the server (an ack, a relay, a refusal)."""
+        return self.server_id in self.endpoint.last_heard
 
     def _queue(self, msg) -> None:
         if len(self._outbox) >= self.max_queued:
@@ -313,6 +329,14 @@ class CollabClient:
             for mid in list(self.uploads.values()):
                 ep.cancel(mid, self.server_id)  # nothing more to send: the caller is told to stop
             raise ServerRefusedError(self.refused)
+        if (not self._no_reply_told and self._init_at is not None and self.connect_timeout_s is not None
+                and not self.server_heard and now - self._init_at >= self.connect_timeout_s):
+            self._no_reply_told = True  # once: a server that comes up late is still welcome
+            if self.on_no_reply is not None:
+                self.on_no_reply(now - self._init_at)
+            else:
+                log.warning("agent %d: no authenticated reply from the server %.1f s after the Init (no server "
+                            "there, or one with a different mission key)", self.agent_id, now - self._init_at)
         if self._init_mid is not None and not self.registered:
             st = ep.transfer_status(self._init_mid, self.server_id)
             if st is not None and st.state == "done":
