@@ -354,3 +354,46 @@ def depth_scale_sensitivity(s1, s2, cands, T: np.ndarray, rel: float = 0.05, px:
         moved = float(np.linalg.norm((Tk[:3, :3] @ p + Tk[:3, 3]) - (T[:3, :3] @ p + T[:3, 3])))
         worst = max(worst, moved if np.isfinite(moved) else float("inf"))  # NaN is not "determined"
     return worst
+
+
+def rotation_std(s1, s2, cands, T: np.ndarray, px: float = 1.0, at: np.ndarray | None = None,
+                 inlier_px: float = 3.0) -> tuple[float, float]:
+    """Standard errors of the direct estimate ``T`` (T_S1_S2) that keypoint errors of ``px``
+    pixels would give it: (rotation, degrees, about its worst axis; displacement of the point
+    ``at`` of submap 2, metres, along its worst direction). (inf, inf) when undetermined.
+
+    Linearised (Gauss-Newton) covariance ``px^2 (J^T J)^-1`` of the pooled two-way reprojection
+    problem of :func:`direct_alignment` at ``T``, over its inlier observations (< ``inlier_px``),
+    translation free: a property of the matched geometry and of the focal length in pixels, not
+    of the particular noise. Why: where the overlap is a narrow, near-planar patch (a wall seen
+    at the edges of two views whose axes are 50-70 deg apart) at 80x60 px (1 px = 1.1 deg), a
+    rotation about the seen surface, with the translation that keeps the surface in place,
+    moves the pixels by a fraction of a pixel: a few matches with a wrong lifted depth (on a
+    depth edge) or a pixel of noise then move the estimate by tens of degrees along that valley
+    while every residual stays at a pixel, the inlier count at 20+ and the depth-scale
+    sensitivity at centimetres (docs/alignment.md, step 1d). Observations are counted as they
+    enter the fit (each match twice, once per direction; a keypoint shared by pooled pairs once
+    per pair), so the standard error is on the optimistic side; the limit is set with that."""
+    obs = _Obs(s1, s2, cands)
+    if len(obs) < 6:
+        return float("inf"), float("inf")
+    inl = np.linalg.norm(obs.residuals(T), axis=1) < inlier_px
+    if inl.sum() < 3:
+        return float("inf"), float("inf")
+
+    def f(xi):
+        return obs.residuals(T @ se3_exp(xi))[inl].ravel()
+
+    h = 1e-6
+    J = np.stack([(f(e) - f(-e)) / (2 * h) for e in np.eye(6) * h], axis=1)
+    H = J.T @ J
+    w = np.linalg.eigvalsh(H)
+    if not np.all(np.isfinite(w)) or w.min() <= 1e-12 * max(w.max(), 1e-300):
+        return float("inf"), float("inf")
+    C = np.linalg.inv(H) * px ** 2
+    rot = float(np.rad2deg(np.sqrt(max(np.linalg.eigvalsh(C[3:, 3:]).max(), 0.0))))
+    p = np.zeros(3) if at is None else np.asarray(at, dtype=np.float64)
+    R = T[:3, :3]  # d(T exp(xi) p)/dxi at 0 = R [I | -[p]x]
+    D = np.stack([R @ (e[:3] + np.cross(e[3:], p)) for e in np.eye(6)], axis=1)
+    trans = float(np.sqrt(max(np.linalg.eigvalsh(D @ C @ D.T).max(), 0.0)))
+    return rot, trans
