@@ -151,6 +151,18 @@ class AlignConfig:
     measure and report only. Measured (docs/alignment.md): 0.4 mm - 5.1 cm on every apartment,
     demo and hall pair with near overlap (local errors 0.5-6.4 cm); 1.1-3.7 m on the hall pairs
     whose overlap was a far wall from 7-10 m apart (local errors 2.2 and 3.0 m where merged)."""
+    rotation_noise_px: float = 1.0
+    """Keypoint error (px) for which the rotation check takes the direct estimate's standard
+    error (refine.rotation_std): the bearings' accuracy the direct stage relies on (< 1 px)."""
+    max_rotation_std_deg: float = 0.67
+    """Do not merge when the direct estimate's rotation has a standard error above this (deg)
+    for ``rotation_noise_px`` keypoint errors: the matches do not determine the rotation (a
+    narrow, near-planar overlap at low resolution; docs/alignment.md, step 1d); the submap stays
+    pending. 0.67 = 3 sigma within the 2 deg per-pair target. It scales with the focal length
+    in pixels (1 px = 1.1 deg at 80x60, 0.55 deg at 160x120). Measured: 0.04-0.14 deg on the
+    pairs of the demo, apartment-two-agents and three hall missions (local errors 1-6 cm,
+    0.1-0.3 deg); 2.45 and 2.54 / 4.09 deg (two places) on the 80x60 apartment pairs that
+    merged 70 cm / 18 deg and 86 cm / 25 deg wrong. inf = measure and report only."""
     n_neighbors: int = 3
     """Keyframes before and after the matched keyframe fed to the aligner, per submap."""
     use_depth: bool = True

@@ -27,7 +27,8 @@ from cgsim.geometry import se3_inverse, so3_log
 from .align_config import AlignConfig, MergeConfig
 from .candidates import CandidatePair, find_candidates, rigid_ransac
 from .procrustes import two_stage_procrustes
-from .refine import depth_scale_sensitivity, direct_alignment, reprojection_inliers, refine_pose_alignment, refine_render_alignment
+from .refine import (depth_scale_sensitivity, direct_alignment, reprojection_inliers, refine_pose_alignment,
+                     refine_render_alignment, rotation_std)
 from .submap import Submap
 from .view_alignment import ViewAligner, make_view_aligner
 
@@ -159,6 +160,12 @@ class PairResult:
     """How far the direct estimate moves under the assumed depth disagreement between the two
     submaps (refine.depth_scale_sensitivity; the smallest over the places tried; NaN when no
     direct estimate was accepted)."""
+    rotation_std_deg: float = float("nan")
+    """Standard error of the kept direct estimate's rotation for ``AlignConfig.rotation_noise_px``
+    keypoint errors (refine.rotation_std, the rotation check: step 1d of docs/alignment.md), and
+    ``translation_std_m`` that of the matched camera of submap 2 (reported only); NaN when not
+    measured (no direct estimate, or its translation already undetermined)."""
+    translation_std_m: float = float("nan")
 
     def to_dict(self) -> dict:
         d = {"a": self.a, "b": self.b, "merged": self.merged, "reason": self.reason,
@@ -168,6 +175,7 @@ class PairResult:
              "n_candidates": self.n_candidates, "t_a": self.t_a, "t_b": self.t_b,
              "trans_err_local_m": self.trans_err_local_m, "rot_err_local_deg": self.rot_err_local_deg,
              "depth_sensitivity_m": self.depth_sensitivity_m,
+             "rotation_std_deg": self.rotation_std_deg, "translation_std_m": self.translation_std_m,
              "stages": [asdict(s) for s in self.stages]}
         return _jsonable(d)
 
@@ -229,8 +237,11 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
         t0 = time.perf_counter()
         # The best verified pair's place first; another place of the overlap only when that
         # estimate is accepted but does not determine the translation (far surfaces seen from
-        # metres apart: depth_scale_sensitivity). A failed estimate goes to the view path, as before.
-        best, tried = None, []
+        # metres apart: depth_scale_sensitivity) or its rotation (a narrow, near-planar patch at
+        # low resolution: rotation_std, step 1d of docs/alignment.md). A failed estimate goes to
+        # the view path, as before.
+        best, tried, passed = None, [], None
+        nan2 = (float("nan"), float("nan"))
         for anchor, pool in _direct_places(s1, s2, candidates, cfg):
             d = direct_alignment(s1, s2, pool, cfg.direct_px)
             if d is None or d.n_inliers < cfg.direct_min_inliers:
@@ -239,25 +250,40 @@ def align_submaps(s1: Submap, s2: Submap, config: AlignConfig = AlignConfig(),
                 if best is None:  # the first place failed: keep it for the render guard
                     dr, direct_pool = d, pool
                 break
-            sn = depth_scale_sensitivity(s1, s2, pool, d.T_S1_S2, cfg.depth_disagreement, cfg.direct_px,
-                                         at=s2.T_submap_cam[pool[0].j][:3, 3])
-            tried.append({"anchor": [pool[0].i, pool[0].j], "n_inliers": d.n_inliers, "depth_sensitivity_m": sn})
+            at = s2.T_submap_cam[pool[0].j][:3, 3]
+            sn = depth_scale_sensitivity(s1, s2, pool, d.T_S1_S2, cfg.depth_disagreement, cfg.direct_px, at=at)
+            place = {"anchor": [pool[0].i, pool[0].j], "n_inliers": d.n_inliers, "depth_sensitivity_m": sn}
+            tried.append(place)
+            sd = nan2
+            if sn <= cfg.max_depth_sensitivity_m:  # the rotation check only where the translation is determined
+                sd = rotation_std(s1, s2, pool, d.T_S1_S2, cfg.rotation_noise_px, at=at)
+                place.update(rotation_std_deg=sd[0], translation_std_m=sd[1])
             if best is None or sn < best[3]:
-                best = (d, pool, anchor, sn)
-            if sn <= cfg.max_depth_sensitivity_m:
+                best = (d, pool, anchor, sn, sd)
+            if sn <= cfg.max_depth_sensitivity_m and not sd[0] > cfg.max_rotation_std_deg:
+                passed = (d, pool, anchor, sn, sd)
                 break
-        sens = float("nan")
+        sens, sd = float("nan"), nan2
         if best is not None:
-            dr, direct_pool, direct_anchor, sens = best
+            # the place that passed both checks (the last one tried), else the best-determined one
+            dr, direct_pool, direct_anchor, sens, sd = passed or best
             T_direct = dr.T_S1_S2
         stage("direct", t0, T_direct, **({"n_inliers": 0, "places": tried} if dr is None else {
             "n_inliers": dr.n_inliers, "n_obs": dr.n_obs, "rms_px": dr.rms_px, "seed": dr.seed,
-            "depth_sensitivity_m": sens, "places": tried}))
+            "depth_sensitivity_m": sens, "rotation_std_deg": sd[0], "translation_std_m": sd[1], "places": tried}))
         res.depth_sensitivity_m = sens
+        res.rotation_std_deg, res.translation_std_m = sd
         if T_direct is not None and sens > cfg.max_depth_sensitivity_m:
             res.reason = (f"not merged: the overlap does not determine the translation (it moves "
                           f"{sens:.2f} m when the two submaps' depths are scaled by +-{cfg.depth_disagreement:.0%}, "
                           f"limit {cfg.max_depth_sensitivity_m:.2f} m; far surfaces seen from cameras far apart?)")
+            res.seconds = time.perf_counter() - t_start
+            return res
+        if T_direct is not None and passed is None:
+            res.reason = (f"not merged: the matches do not determine the rotation (standard error "
+                          f"{sd[0]:.2f} deg for {cfg.rotation_noise_px:g} px keypoint errors, limit "
+                          f"{cfg.max_rotation_std_deg:.2f} deg; {dr.n_obs} observations over a narrow or "
+                          f"near-planar overlap at {s1.intrinsics.width}x{s1.intrinsics.height} px?)")
             res.seconds = time.perf_counter() - t_start
             return res
     # 2) The paper's path: view aligner + two-stage Procrustes + pose refinement ("view", or
