@@ -332,7 +332,9 @@ def score_global(run_dir: str | Path, names: list[str]) -> dict:
              "trans_err_fit_m": _nan(), "rot_err_fit_deg": _nan(),
              "trans_err_origin_m": _nan(), "rot_err_origin_deg": _nan(),
              "depth_sensitivity_m": _nan() if p.get("depth_sensitivity_m") is None
-             else float(p["depth_sensitivity_m"])}
+             else float(p["depth_sensitivity_m"]),
+             "rotation_std_deg": _nan() if p.get("rotation_std_deg") is None
+             else float(p["rotation_std_deg"])}
         T_ab = p.get("T_a_b")
         if T_ab is not None and d["a"] in T_wS and d["b"] in T_wS:
             T_ab = np.asarray(T_ab, dtype=np.float64)
