@@ -215,7 +215,11 @@ def apply_alignment(T_est: np.ndarray, S_align: np.ndarray) -> np.ndarray:
     """
     T = _as_poses(T_est, "T_est")
     S = np.asarray(S_align, dtype=np.float64)
-    s = float(np.cbrt(np.linalg.det(S[:3, :3])))
+    # the scale as a column's norm, not cbrt(det): a Sim(3) fit onto a reference that hardly moves
+    # has s ~ 1e-110, whose cube underflows to 0 (R_a would be 0/0)
+    s = float(np.linalg.norm(S[:3, 0]))
+    if not (np.isfinite(s) and s > 0):
+        raise ValueError(f"apply_alignment: the similarity has no positive finite scale (got {s!r})")
     R_a = S[:3, :3] / s
     out = np.empty_like(T)
     out[:, :3, :3] = R_a @ T[:, :3, :3]

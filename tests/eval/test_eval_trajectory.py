@@ -495,3 +495,19 @@ def test_run_metrics_carry_the_rotation_breakdown():
     assert m["rotation_breakdown_origin"]["align"] == "origin"
     assert m["rotation_breakdown_origin"]["tilt_max_deg"] == pytest.approx(1.0, rel=1e-6)
     assert evaluate_trajectory(est[:2], ref[:2])["rotation_breakdown_origin"] is None
+
+
+def test_apply_alignment_keeps_rotations_for_a_vanishing_scale():
+    """A Sim(3) fit onto a reference that hardly moves gives s ~ 1e-110: cbrt(det) underflowed
+    to 0 and the rotations came out NaN; the scale is read from a column's norm instead."""
+    from cgsim.eval.trajectory import apply_alignment
+
+    S = np.eye(4)
+    S[:3, :3] = 1e-110 * np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    T = np.tile(np.eye(4), (2, 1, 1))
+    T[1, :3, 3] = [1.0, 2.0, 3.0]
+    out = apply_alignment(T, S)
+    np.testing.assert_allclose(out[0, :3, :3], S[:3, :3] / 1e-110, atol=1e-12)
+    np.testing.assert_allclose(out[1, :3, 3], 0.0, atol=1e-100)
+    with pytest.raises(ValueError, match="no positive finite scale"):
+        apply_alignment(T, np.zeros((4, 4)))
