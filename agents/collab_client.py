@@ -328,6 +328,11 @@ class CollabClient:
             log.info("agent %d: the server ended the session: %s", self.agent_id, self.refused)
             for mid in list(self.uploads.values()):
                 ep.cancel(mid, self.server_id)  # nothing more to send: the caller is told to stop
+            if self.state.uploads:
+                # a refused upload must not be resumed by a rerun with this state file: the server
+                # answers nothing for a message it refused, and the rerun would wait out its timeout
+                self.state.uploads.clear()
+                self.state.save()
             raise ServerRefusedError(self.refused)
         if (not self._no_reply_told and self._init_at is not None and self.connect_timeout_s is not None
                 and not self.server_heard and now - self._init_at >= self.connect_timeout_s):
@@ -572,44 +577,59 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
     client.start(name, seq.intrinsics, has_imu=True, software_version="cgsim")
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
     kf_enc: dict[int, np.ndarray] = {}
-    for i in range(n):
-        frame = seq.frame(i)
-        apply_advice(agent, dk.on_frame(frame.rgb))
-        gt = seq.ground_truth(i) if model.uses_ground_truth else None
-        T = agent.process(frame, gt)
-        if agent.records[-1].is_keyframe:
-            v = dk.encoding_for_keyframe(frame.rgb)
-            kf_enc[frame.index] = v
-            client.send_encoding(frame.index, float(frame.t), v)
-            client.send_pose(submap_id, frame.index, float(frame.t), T)
-        for e in client.step():
-            dk.on_remote_encoding(e)
-        if progress:
-            print(f"\rframe {i + 1}/{n} kf={len(agent.mapper.keyframes)} remote={len(client.remote)}", end="", flush=True)
-    agent.finish()
-    kfs = agent.keyframes
-    msg = build_submap_message(client.agent_id, submap_id, seq.intrinsics, agent.gmap, [k.rgb for k in kfs],
-                               np.stack([k.T_world_cam for k in kfs]), np.array([k.t for k in kfs]),
-                               np.stack([kf_enc.get(k.index, dk.encoding_for_keyframe(k.rgb)) for k in kfs]))
-    client.upload_submap(msg)
-    t_end = time.monotonic() + upload_timeout_s
-    while not client.upload_done(submap_id) and time.monotonic() < t_end:
-        client.step()  # a stalled upload is resumed by the client itself
-        time.sleep(0.002)
-    done = client.upload_done(submap_id)
-    client.bye("mission complete" if done else "upload incomplete")
-    t_bye = time.monotonic() + 2.0
-    while client.endpoint.pending_transfers and time.monotonic() < t_bye:
-        client.step()
-        time.sleep(0.005)
-    summary = {"agent_id": client.agent_id, "frames": n, "keyframes": len(kfs),
+    refused: ServerRefusedError | None = None
+    done, finished, submap_bytes = False, False, 0
+    try:
+        for i in range(n):
+            frame = seq.frame(i)
+            apply_advice(agent, dk.on_frame(frame.rgb))
+            gt = seq.ground_truth(i) if model.uses_ground_truth else None
+            T = agent.process(frame, gt)
+            if agent.records[-1].is_keyframe:
+                v = dk.encoding_for_keyframe(frame.rgb)
+                kf_enc[frame.index] = v
+                client.send_encoding(frame.index, float(frame.t), v)
+                client.send_pose(submap_id, frame.index, float(frame.t), T)
+            for e in client.step():
+                dk.on_remote_encoding(e)
+            if progress:
+                print(f"\rframe {i + 1}/{n} kf={len(agent.mapper.keyframes)} remote={len(client.remote)}", end="",
+                      flush=True)
+        agent.finish()
+        finished = True
+        kfs = agent.keyframes
+        msg = build_submap_message(client.agent_id, submap_id, seq.intrinsics, agent.gmap, [k.rgb for k in kfs],
+                                   np.stack([k.T_world_cam for k in kfs]), np.array([k.t for k in kfs]),
+                                   np.stack([kf_enc.get(k.index, dk.encoding_for_keyframe(k.rgb)) for k in kfs]))
+        submap_bytes = len(msg.encode())
+        client.upload_submap(msg)
+        t_end = time.monotonic() + upload_timeout_s
+        while not client.upload_done(submap_id) and time.monotonic() < t_end:
+            client.step()  # a stalled upload is resumed by the client itself
+            time.sleep(0.002)
+        done = client.upload_done(submap_id)
+        client.bye("mission complete" if done else "upload incomplete")
+        t_bye = time.monotonic() + 2.0
+        while client.endpoint.pending_transfers and time.monotonic() < t_bye:
+            client.step()
+            time.sleep(0.005)
+    except ServerRefusedError as exc:
+        # the run's own results are still the user's: written below, then the refusal goes up
+        refused = exc
+    summary = {"agent_id": client.agent_id, "frames": len(agent.records), "keyframes": len(agent.keyframes),
                "remote_encodings": len(client.remote), "dynamic_matches": dk.matches,
-               "forced_keyframes": dk.forced, "submap_bytes": len(msg.encode()), "uploaded": done}
-    if out_dir is not None:
+               "forced_keyframes": dk.forced, "submap_bytes": submap_bytes, "uploaded": done and refused is None}
+    if refused is not None:
+        summary["refused"] = refused.reason
+    if out_dir is not None and agent.records:
         from .runner import write_slam_outputs
 
+        if not finished:
+            agent.finish()
         out = Path(out_dir)
         # trajectory.txt, keyframes.txt, map.ply, metrics.json as cgsim slam writes them (cgsim eval OUT)
         write_slam_outputs(out, agent, seq, dataset_dir, model)
         (out / "collab.json").write_text(json.dumps(summary, indent=2))
+    if refused is not None:
+        raise refused
     return summary

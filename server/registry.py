@@ -252,6 +252,12 @@ class AddressBinding:
         if addr == b.prev:
             # Replays count here: the one that took over may have run the sequence numbers ahead.
             if not b.prev_left and now - b.since > self.grace_s:
+                if not fresh:
+                    # alive, but behind the sequence numbers the new holder used: the replay window
+                    # would drop all it sends, so the new holder keeps the id and the old one is told
+                    self._clash(node_id, b.addr, addr, now, live=False)
+                    b.prev = None
+                    return "refused"
                 newcomer = b.addr  # the old holder is alive: it keeps the id
                 b.addr, b.heard, b.since, b.prev, b.pending = addr, now, now, None, {}
                 self._clash(node_id, addr, newcomer, now)

@@ -499,7 +499,17 @@ class CollabServer:
 
     # -- who may speak for an id ---------------------------------------------------------------
     def _check_sender(self, sender: int, addr, now: float, fresh: bool) -> bool:
-        """The endpoint's sender filter: every authentic datagram, before the replay window."""
+        """The endpoint's sender filter: every authentic datagram, before the replay window.
+        It runs inside the endpoint's poll, where an exception would drop the whole batch of
+        completed messages (their senders already told "done"): a failure here accepts the
+        datagram, as before this check existed, and is counted."""
+        try:
+            return self._check_sender_unguarded(sender, addr, now, fresh)
+        except Exception as exc:  # noqa: BLE001 - nothing may escape into the endpoint's poll
+            self.guard.handler_failed("sender_filter", exc)
+            return True
+
+    def _check_sender_unguarded(self, sender: int, addr, now: float, fresh: bool) -> bool:
         rec = self.registry.get(sender)
         verdict = self.addresses.check(sender, addr, now, fresh, None if rec is None else rec.state)
         if verdict == "ok":
@@ -536,7 +546,15 @@ class CollabServer:
 
     def _accept_message(self, r: Received, payload: bytes) -> bool:
         """The endpoint's message filter: a Submap whose (agent, submap id) is already stored with
-        other bytes is refused, so its sender never sees it complete (it would think it uploaded)."""
+        other bytes is refused, so its sender never sees it complete (it would think it uploaded).
+        Guarded as ``_check_sender`` is: a failure accepts the message and is counted."""
+        try:
+            return self._accept_message_unguarded(r, payload)
+        except Exception as exc:  # noqa: BLE001 - nothing may escape into the endpoint's poll
+            self.guard.handler_failed("message_filter", exc)
+            return True
+
+    def _accept_message_unguarded(self, r: Received, payload: bytes) -> bool:
         m = r.message
         if not isinstance(m, Submap):
             return True
@@ -561,7 +579,10 @@ class CollabServer:
         self.guard.counters["submap_conflict"] += 1
         log.warning("%s", reason.split(": ", 1)[1])
         if self.store is not None:
-            self.store.put_rejected(src, sid, payload, reason)
+            try:
+                self.store.put_rejected(src, sid, payload, reason)
+            except OSError as exc:  # disk full: the refusal stands, only the evidence copy is lost
+                self.guard.handler_failed("put_rejected", exc)
 
     # -- handlers ------------------------------------------------------------------------------
     def _dispatch(self, r: Received, now: float) -> None:

@@ -7,6 +7,7 @@ line the user gets and the exit status.
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -135,4 +136,7 @@ def test_an_agent_whose_id_is_taken_by_a_live_agent_exits_1_naming_it(tiny, tmp_
     assert errors == [f"cgsim agent: error: agent id 1 is already in use by another live agent at {ihost}:{iport}; "
                       "pass --agent-id N, an id no other agent of the mission uses (0..31)"], cap.err
     assert srv.counters()["guard"]["agent_id_clash"] == 1
-    assert not (tmp_path / "b" / "collab.json").exists()  # nothing to report as uploaded
+    # the run's own results are kept, and say the upload was refused, not done
+    collab = json.loads((tmp_path / "b" / "collab.json").read_text())
+    assert collab["uploaded"] is False and collab["refused"].startswith("id-in-use")
+    assert (tmp_path / "b" / "trajectory.txt").is_file()

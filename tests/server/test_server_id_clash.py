@@ -219,10 +219,23 @@ def test_binding_an_old_holder_back_after_a_takeover_is_a_clash_and_keeps_its_id
     ab.check(1, B, 1.0, True, ACTIVE)
     assert ab.check(1, B, 3.1, True, ACTIVE) == "ok"  # A's link was silent for 2 s: B took over
     assert ab.check(1, A, 3.2, True, ACTIVE) == "held"  # within the grace of the takeover
-    assert ab.check(1, A, 4.0, False, ACTIVE) == "ok"  # A is alive (even its replays say so)
+    assert ab.check(1, A, 4.0, True, ACTIVE) == "ok"  # A is alive, and can still be heard
     [(clash, _)] = ab.take_refusals()
     assert (clash.incumbent, clash.newcomer) == (A, B) and ab.address(1) == A
     assert ab.check(1, B, 4.1, True, ACTIVE) == "refused"
+
+
+def test_binding_an_old_holder_that_only_replays_after_a_takeover_is_told_it_is_stale():
+    """B ran the id's sequence numbers ahead: every packet of A is a replay now. Handing the id
+    back to A would leave neither process heard, so B keeps it and A is refused as stale."""
+    ab = AddressBinding(2.0)
+    ab.check(1, A, 0.0, True, ACTIVE)
+    ab.check(1, B, 1.0, True, ACTIVE)
+    assert ab.check(1, B, 3.1, True, ACTIVE) == "ok"
+    assert ab.check(1, A, 4.0, False, ACTIVE) == "refused"
+    [(clash, _)] = ab.take_refusals()
+    assert not clash.live and (clash.incumbent, clash.newcomer) == (B, A) and ab.address(1) == B
+    assert ab.check(1, B, 4.1, True, ACTIVE) == "ok"
 
 
 def test_binding_after_bye_a_new_address_takes_the_id_at_once_and_the_old_ones_tail_is_ignored():
@@ -292,6 +305,41 @@ def test_a_different_submap_under_a_stored_id_is_refused_and_never_reported_comp
     w.run(5.0, until=lambda: c.upload_done(0))
     assert c.upload_done(0) and w.server.stats.submaps_duplicate == 1
     assert w.server.counters()["guard"]["submap_conflict"] == 1
+
+
+def test_a_conflict_the_server_cannot_store_is_still_refused_and_loses_no_other_message(tmp_path, monkeypatch):
+    """The refusal runs inside the endpoint's poll: an exception there (the disk full when the
+    refused copy is kept) dropped the whole batch, other agents' completed messages included.
+    And the refused sender forgets its upload, so a rerun with its state file does not resume
+    a message the server will never answer."""
+    import json
+
+    w = Mission(state_dir=tmp_path / "state")
+    a = w.add_agent(1)
+    a.upload_submap(tiny_submap(1, 0, seed=3))
+    w.run(5.0, until=lambda: a.upload_done(0))
+
+    def disk_full(*args, **kw):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(w.server.store, "put_rejected", disk_full)
+    ep = ReliableEndpoint(1, w.net.endpoint(1), KEY, w.clock, initial_sequence=a.endpoint.next_sequence + 10_000,
+                          initial_message_id=7_000_000)
+    b = CollabClient(1, ep, state_path=tmp_path / "b_state.json")
+    b.start("agent_1", K_SMALL)
+    w.clients[1] = b
+    other = w.add_agent(2)
+    b.upload_submap(tiny_submap(1, 0, seed=4))
+    other.upload_submap(tiny_submap(2, 0, seed=5))
+    with pytest.raises(ServerRefusedError) as info:
+        w.run(10.0)
+    assert info.value.kind == REFUSAL_SUBMAP_CONFLICT
+    del w.clients[1]
+    w.run(5.0, until=lambda: other.upload_done(0))
+    assert other.upload_done(0) and w.server.stats.submaps_received == 2
+    guard = w.server.counters()["guard"]
+    assert guard["submap_conflict"] == 1 and guard.get("handler_error:put_rejected", 0) >= 1
+    assert json.loads((tmp_path / "b_state.json").read_text())["uploads"] == {}
 
 
 def test_cgsim_agent_message_ids_start_at_random_unless_the_state_file_says_where(tmp_path):
