@@ -84,7 +84,7 @@ def _imu_scale(seq, t: np.ndarray, T_est: np.ndarray) -> dict | None:
         return None
     try:
         # a realism dataset's frame stamps may run on a drifting camera clock (calib.yaml says)
-        t_imu = camera_stamps_to_imu_clock(t, seq.camera_time_sync)
+        t_imu = camera_stamps_to_imu_clock(t, seq.camera_time_sync, float(seq.calib.get("time_offset_s", 0.0)))
         return imu_scale_check(t_imu, T_est, seq.imu, seq.T_cam_imu).to_dict()
     except Exception as e:  # too short a run, bad IMU timestamps...: say so, never lose the run's metrics
         return {"error": f"{type(e).__name__}: {e}"}

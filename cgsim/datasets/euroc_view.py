@@ -74,9 +74,11 @@ def timeshift_cam_imu(calib: Calibration) -> tuple[float, float]:
     clock's drift (ppm): the clean world's ``time_offset_s`` minus a realism preset's camera
     clock offset (its stamps are t (1 + drift) + offset on a true-time IMU clock), exact at
     t = 0; with drift the shift changes by -drift * 1e-6 per second of recording."""
+    from cgsim.eval.imu_scale import camera_stamps_to_imu_clock  # the one clock model
+
     ts = ((calib.extra.get("realism") or {}).get("camera") or {}).get("time_sync") or {}
-    return (float(calib.extra.get("time_offset_s", 0.0)) - float(ts.get("offset_s", 0.0)),
-            float(ts.get("drift_ppm", 0.0)))
+    shift = float(camera_stamps_to_imu_clock(np.zeros(1), ts, float(calib.extra.get("time_offset_s", 0.0)))[0])
+    return shift, float(ts.get("drift_ppm", 0.0))
 
 
 def _kalibr_files(mav0: Path, calib: Calibration, cam_rate: float, imu_rate: float | None) -> None:

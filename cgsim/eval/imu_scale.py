@@ -61,14 +61,17 @@ from cgsim.types import ImuSamples
 __all__ = ["ImuScaleResult", "imu_scale_check", "camera_stamps_to_imu_clock"]
 
 
-def camera_stamps_to_imu_clock(t: np.ndarray, time_sync: dict | None) -> np.ndarray:
-    """Frame stamps on the camera's clock -> the IMU's clock, for a camera whose clock error is
-    ``time_sync`` = {"offset_s", "drift_ppm"} (cgsim.sim.realism.TimeSync: stamp = t (1 + drift
-    1e-6) + offset; the IMU keeps the true clock). None: the clocks agree."""
+def camera_stamps_to_imu_clock(t: np.ndarray, time_sync: dict | None, time_offset_s: float = 0.0) -> np.ndarray:
+    """Frame stamps on the camera's clock -> the IMU's clock: the one model of the two clocks
+    (the Kalibr ``timeshift_cam_imu`` of an export is this map at t = 0). ``time_sync`` =
+    {"offset_s", "drift_ppm"}: a realism camera whose stamps are t (1 + drift 1e-6) + offset of
+    the true time (cgsim.sim.realism.TimeSync), None when the camera keeps the true clock;
+    ``time_offset_s``: the world's Kalibr offset t_imu = t_cam + offset (calib.yaml's
+    ``time_offset_s``), on top of it."""
     t = np.asarray(t, dtype=np.float64)
-    if not time_sync:
-        return t
-    return (t - float(time_sync.get("offset_s", 0.0))) / (1.0 + 1e-6 * float(time_sync.get("drift_ppm", 0.0)))
+    if time_sync:
+        t = (t - float(time_sync.get("offset_s", 0.0))) / (1.0 + 1e-6 * float(time_sync.get("drift_ppm", 0.0)))
+    return t + float(time_offset_s)
 
 
 @dataclass(frozen=True, slots=True)

@@ -118,7 +118,8 @@ def _imu_scale(d: Path, t: np.ndarray, T: np.ndarray, cam: dict) -> dict | None:
         return None
     try:
         imu = read_euroc_imu(f)
-        t_imu = camera_stamps_to_imu_clock(t, cam.get("time_sync"))  # realism: stamps on the camera clock
+        # realism: stamps on the camera clock; plus the world's Kalibr offset where one was set
+        t_imu = camera_stamps_to_imu_clock(t, cam.get("time_sync"), float(cam.get("time_offset_s") or 0.0))
         if imu.t[0] > t_imu[0] + 1e-3 or imu.t[-1] < t_imu[-1] - 1e-3:
             return {"error": f"{f} covers {imu.t[0]:.3f}-{imu.t[-1]:.3f} s, the trajectory "
                              f"{t_imu[0]:.3f}-{t_imu[-1]:.3f} s: truncated or not this run's"}

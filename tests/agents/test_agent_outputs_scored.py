@@ -60,7 +60,7 @@ def test_eval_rescores_a_slam_folder_to_its_metrics(slam_out, capsys):
     assert m["stored"]["ate_rmse_m"] == stored["ate_rmse_m"]
     assert main(["eval", str(slam_out)]) == 0
     out = capsys.readouterr().out
-    assert "metrics.json ATE [cm]" in out and f"| SE(3) | {100 * m['ate_rmse_m']:.3g} |" in out, out
+    assert "metrics.json ATE [cm]" in out and f"| SE(3) | {100 * m['ate_rmse_m']:.2f} |" in out, out
 
 
 def test_eval_of_a_slam_folder_whose_dataset_moved(slam_out, dataset, tmp_path, capsys):

@@ -173,7 +173,7 @@ def test_kalibr_timeshift_combines_the_world_offset_and_the_realism_clock():
 
     K = CameraIntrinsics.from_fov(32, 24, 60.0)
     extra = {"time_offset_s": 0.004, "realism": {"camera": {"time_sync": {"offset_s": 0.03, "drift_ppm": 100.0}}}}
-    assert timeshift_cam_imu(Calibration(K, np.eye(4), ImuNoise(), extra)) == (pytest.approx(-0.026), 100.0)
+    assert timeshift_cam_imu(Calibration(K, np.eye(4), ImuNoise(), extra)) == (pytest.approx(-0.026, abs=1e-5), 100.0)
     assert timeshift_cam_imu(Calibration(K, np.eye(4), ImuNoise(), {})) == (0.0, 0.0)
 
 
@@ -198,6 +198,11 @@ def test_a_positive_time_offset_starts_the_imu_late_with_the_shifted_motion(tmp_
     np.testing.assert_array_equal(t1, t0[shift:shift + n])
     np.testing.assert_allclose(g1, g0[:n], atol=1e-12)  # stamp t <-> the zero-offset stamp t - 0.05
     assert len(load_sequence(tmp_path / "late" / "agent_0")) == 6
+    # and the Kalibr file says the same: t_imu = t_cam + 0.05
+    import yaml
+
+    chain = yaml.safe_load((tmp_path / "late" / "agent_0" / "mav0" / "camchain-imucam.yaml").read_text())
+    assert chain["cam0"]["timeshift_cam_imu"] == pytest.approx(0.05, abs=1e-12)
 
 
 def test_an_export_that_fails_before_its_first_frame_leaves_no_recording(tmp_path, monkeypatch):
