@@ -48,7 +48,7 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
     cfg.write_text("mapping: {iterations_per_keyframe: 4}\ntracking: {gn_iterations: 4}\n")
     state = tmp_path / "state"
     srv = subprocess.Popen(_cgsim("server", "--port", "0", "--key-file", str(key), "--state-dir", str(state),
-                                  "--merge", "none", "--log-level", "WARNING"),
+                                  "--merge", "globalmap", "--log-level", "WARNING"),
                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = _readline(srv, timeout_s=120)
@@ -76,3 +76,7 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
     assert stored.is_file() and stored.stat().st_size == summary["submap_bytes"]
     reg = json.loads((state / "registry.json").read_text())
     assert reg["registry"]["agents"]["0"]["name"] == "agent_0"
+    # the global map stage writes a mission run folder's layout to STATE_DIR/merged (not global/global/)
+    merged = json.loads((state / "merged" / "summary.json").read_text())
+    assert merged["merged"] == ["agent_0"] and (state / "merged" / "global_map.ply").is_file()
+    assert (state / "merged" / merged["agent_files"]["agent_0"]).is_file()
