@@ -22,24 +22,9 @@ from server.align_config import AlignConfig
 from server.candidates import CandidatePair
 from server.merge import align_submaps, pose_error
 from server.refine import _Obs, direct_alignment, rotation_std
+from synthetic_views import cam_on_x, project
 
 LIMIT = AlignConfig().max_rotation_std_deg
-
-
-def _cam(x: float, yaw_deg: float) -> np.ndarray:
-    """T_world_cam of an OpenCV camera at (x, 0, 0) looking along +z turned by yaw about y."""
-    a = np.deg2rad(yaw_deg)
-    T = np.eye(4)
-    T[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    T[:3, 3] = [x, 0.0, 0.0]
-    return T
-
-
-def _project(T_world_cam, X, intr):
-    Xc = (X - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-    uv = np.c_[Xc[:, 0] / Xc[:, 2] * intr.fx + intr.cx, Xc[:, 1] / Xc[:, 2] * intr.fy + intr.cy]
-    ok = (Xc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < intr.width) & (uv[:, 1] >= 0) & (uv[:, 1] < intr.height)
-    return uv, ok, Xc[:, 2]
 
 
 def _lift(T_frame_cam, uv, z, intr):
@@ -62,13 +47,13 @@ def _pair(kind: str, n_edge: int = 0, edge_rel: float = 0.4, seed: int = 0):
     if kind == "narrow":
         intr = CameraIntrinsics.from_fov(80, 60, 60.0)
         X = np.c_[rng.uniform(-0.3, 0.3, 16), rng.uniform(-0.4, 0.4, 16), np.full(16, 2.3)]
-        Ti, Tj = _cam(-0.35, -18.0), _cam(0.35, 18.0)
+        Ti, Tj = cam_on_x(-0.35, -18.0), cam_on_x(0.35, 18.0)
     else:
         intr = CameraIntrinsics.from_fov(160, 120, 60.0)
         X = np.c_[rng.uniform(-1.2, 1.2, 120), rng.uniform(-0.8, 0.8, 120), rng.uniform(2.0, 4.0, 120)]
-        Ti, Tj = _cam(-0.15, 5.0), _cam(0.15, -5.0)
-    uva, oka, za = _project(Ti, X, intr)
-    uvb, okb, zb = _project(Tj, X, intr)
+        Ti, Tj = cam_on_x(-0.15, 5.0), cam_on_x(0.15, -5.0)
+    uva, oka, za = project(Ti, X, intr)
+    uvb, okb, zb = project(Tj, X, intr)
     k = oka & okb
     uva, uvb, za, zb = uva[k], uvb[k], za[k], zb[k]
     fa, fb = np.ones(len(uva)), np.ones(len(uva))

@@ -12,35 +12,20 @@ from cgsim.geometry import se3_inverse
 from cgsim.types import CameraIntrinsics
 from server.candidates import CandidatePair
 from server.refine import depth_scale_sensitivity, direct_alignment
+from synthetic_views import cam_on_x, project
 
 INTR = CameraIntrinsics.from_fov(160, 120, 60.0)
-
-
-def _cam(x: float, yaw_deg: float) -> np.ndarray:
-    """T_world_cam of an OpenCV camera at (x, 0, 0) looking along +z turned by yaw about -y."""
-    a = np.deg2rad(yaw_deg)
-    T = np.eye(4)
-    T[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    T[:3, 3] = [x, 0.0, 0.0]
-    return T
-
-
-def _project(T_world_cam, X):
-    Xc = (X - T_world_cam[:3, 3]) @ T_world_cam[:3, :3]
-    uv = np.c_[Xc[:, 0] / Xc[:, 2] * INTR.fx + INTR.cx, Xc[:, 1] / Xc[:, 2] * INTR.fy + INTR.cy]
-    ok = (Xc[:, 2] > 0.1) & (uv[:, 0] >= 0) & (uv[:, 0] < 160) & (uv[:, 1] >= 0) & (uv[:, 1] < 120)
-    return uv, ok
 
 
 def _pair(wall_z: float, baseline: float, yaw_deg: float):
     """Submap 1 = world frame; submap 2 = world shifted by (1, 0, 0.5) m; one verified pair."""
     rng = np.random.default_rng(0)
     X = np.c_[rng.uniform(-6, 6 + baseline, 300), rng.uniform(-2, 2, 300), np.full(300, wall_z)]
-    T_w_ci, T_w_cj = _cam(0.0, 0.0), _cam(baseline, -yaw_deg)
+    T_w_ci, T_w_cj = cam_on_x(0.0, 0.0), cam_on_x(baseline, -yaw_deg)
     T_S1_S2 = np.eye(4)
     T_S1_S2[:3, 3] = [1.0, 0.0, 0.5]
-    uv_a, oka = _project(T_w_ci, X)
-    uv_b, okb = _project(T_w_cj, X)
+    uv_a, oka, _ = project(T_w_ci, X, INTR)
+    uv_b, okb, _ = project(T_w_cj, X, INTR)
     k = oka & okb
     assert k.sum() >= 30
     T_S2_w = se3_inverse(T_S1_S2)
