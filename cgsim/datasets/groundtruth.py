@@ -46,11 +46,11 @@ class GroundTruthTrajectory:
 
 
 def _first_data_line(path: Path) -> str:
-    from .tum import _stripped_data_lines
+    from .tum import NO_POSES, _stripped_data_lines
 
     for _, line in _stripped_data_lines(path):
         return line
-    raise DatasetFormatError(path, None, "no poses (the file is empty or only comments)")
+    raise DatasetFormatError(path, None, NO_POSES)
 
 
 def _find(dataset: Path) -> tuple[Path, Path | None]:
@@ -135,8 +135,6 @@ def load_groundtruth(dataset: str | Path | None = None, groundtruth: str | Path 
         # TUM's fr2/desk repeats a stamp (docs/datasets.md): keep the first, as load_sequence does
         t, T = read_tum_trajectory(file, duplicates="first")
         own = "camera"
-    if len(t) == 0:
-        raise DatasetFormatError(file, None, "no poses (the file is empty or only comments)")
     if frame == own:
         return GroundTruthTrajectory(t, T, file, frame)
     if own == "imu":

@@ -189,13 +189,19 @@ def write_tum_list(path: str | Path, t: Seq[float], files: Seq[str], header: str
 # ----------------------------------------------------------------------------- trajectories
 
 
-def read_tum_trajectory(path: str | Path, duplicates: str = "error") -> tuple[np.ndarray, np.ndarray]:
+NO_POSES = "no poses (the file is empty or only comments)"
+
+
+def read_tum_trajectory(path: str | Path, duplicates: str = "error",
+                        allow_empty: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Read a TUM trajectory file -> (t [N] seconds, T_world_cam [N, 4, 4]).
 
     Lines are ``timestamp tx ty tz qx qy qz qw``. Quaternions within ``QUAT_NORM_TOL`` of
     unit norm are normalised; others are an error. Timestamps must strictly increase.
     ``duplicates="first"`` instead keeps the first of lines sharing a timestamp: TUM's own
     fr2/desk ground truth has one such pair (timestamps are printed to 0.1 ms).
+    ``allow_empty=False``: a file without poses is a DatasetFormatError (``NO_POSES``) too, for
+    readers that need a trajectory (a replay, an estimate to score); otherwise empty arrays.
     Raises DatasetFormatError naming the file and line.
     """
     if duplicates not in ("error", "first"):
@@ -209,6 +215,9 @@ def read_tum_trajectory(path: str | Path, duplicates: str = "error") -> tuple[np
         toks.append(tok)
         lines.append(lineno)
     if not toks:
+        if not allow_empty:
+            raise DatasetFormatError(path, None, f"{NO_POSES}; a TUM trajectory has lines "
+                                     "'timestamp tx ty tz qx qy qz qw'")
         return np.zeros(0), np.zeros((0, 4, 4))
     try:
         a = np.asarray(toks, dtype=np.float64)   # fast path; the slow one finds the culprit

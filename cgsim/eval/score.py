@@ -42,13 +42,11 @@ def read_estimate(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     if not p.is_file():
         raise DatasetFormatError(p, None, "not a file")
     first = next(iter(_stripped_data_lines(p)), None)
-    if first is None:
-        raise DatasetFormatError(p, None, "no poses (the file is empty or only comments)")
-    if "," in first[1]:
+    if first is not None and "," in first[1]:
         # an EuRoC-style CSV would otherwise read as "1 column"
         raise DatasetFormatError(p, first[0], "comma-separated; an estimate must be a TUM file: "
                                  "'timestamp tx ty tz qx qy qz qw' separated by spaces, stamps in seconds")
-    return read_tum_trajectory(p)
+    return read_tum_trajectory(p, allow_empty=False)
 
 
 def _ate_fields(r) -> dict:

@@ -192,10 +192,7 @@ class World:
         from cgsim.geometry import se3_inverse
         from cgsim.sim.trajectory import Trajectory
 
-        t, T = read_tum_trajectory(spec.trajectory_file, duplicates="first")
-        if len(t) == 0:
-            raise ValueError(f"{spec.trajectory_file}: no poses (the file is empty or only comments); a TUM "
-                             f"trajectory has lines 'timestamp tx ty tz qx qy qz qw'")
+        t, T = read_tum_trajectory(spec.trajectory_file, duplicates="first", allow_empty=False)
         t = t - t[0]
         keep = t <= duration + 0.2
         t, T = t[keep], T[keep]
