@@ -196,10 +196,12 @@ class AddressBinding:
       (``IdClash.live`` False): it is behind the sequence numbers the id already used, so the
       replay window would drop everything it sends (a restart without its state file, or a
       second agent on an id that another one used and left);
-    - any datagram from the address that held the id before a takeover, more than ``grace_s``
-      later, is a clash too (the old holder's link was only lossy for a while): it
-      gets the id back and the one that took over is refused. Not if the old holder had said
-      Bye: its last datagrams (acks, heartbeats) are dropped;
+    - a fresh datagram from the address that held the id before a takeover, more than
+      ``grace_s`` later, is a clash too (the old holder's link was only lossy for a while): it
+      gets the id back and the one that took over is refused. If it can only replay (the one
+      that took over ran the sequence numbers ahead), it could never be heard again: it is
+      refused instead (``IdClash.live`` False). Not if the old holder had said Bye: its last
+      datagrams (acks, heartbeats) are dropped;
     - a refused address is dropped until it has been quiet for ``forget_s``.
 
     What a newcomer that took over the id sent before the old holder spoke again (its Init,
@@ -250,7 +252,7 @@ class AddressBinding:
                         self._clash(node_id, addr, new, now)
             return "ok"
         if addr == b.prev:
-            # Replays count here: the one that took over may have run the sequence numbers ahead.
+            # Replays are a sign of life too: the one that took over may have run the sequence numbers ahead.
             if not b.prev_left and now - b.since > self.grace_s:
                 if not fresh:
                     # alive, but behind the sequence numbers the new holder used: the replay window
