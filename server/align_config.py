@@ -114,6 +114,44 @@ class PoseGraphConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class OverlapConfig:
+    """The cross-agent overlap graph of the merged map (server/overlap.py, ours; docs/place_recognition.md
+    "Overlaps from the merged map").
+
+    Once two agents' submaps are merged, which of their keyframes see the same surfaces is a
+    question of geometry, not appearance: every cross-agent keyframe pair is scored by the
+    covisibility that the merged keyframe poses and each submap's depth (rendered from its own
+    Gaussians) predict, with the definition of the ground truth
+    (cgsim.models.place_recognition.covisibility) but tolerances widened for estimated poses
+    and depth. Written as overlaps.csv beside the merged map."""
+
+    enabled: bool = True
+    rel_tol: float = 0.15
+    """Depth agreement, relative part: 3 x the simulated depth model's 5 % per-frame scale error."""
+    abs_tol_m: float = 0.30
+    """Depth agreement, absolute part (m): a few times a merged keyframe's position error (~10 cm)."""
+    stride: int = 8
+    """Every stride-th pixel of each keyframe's depth is tested (8: 300 points at 160x120; stride 4
+    gives the same ranking on the apartment benchmark at 4x the cost)."""
+    min_overlap: float = 0.05
+    """Pairs predicted below this are not written."""
+    threshold: float = 0.30
+    """Predicted overlap at which a pair counts as overlapping (the ground truth's covisible
+    definition; scored against ground truth in a mission's metrics)."""
+
+    def __post_init__(self) -> None:
+        for name in ("rel_tol", "abs_tol_m", "min_overlap", "threshold"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < float("inf")):
+                raise ValueError(f"overlap.{name} must be a finite number >= 0, got {v!r}")
+        if not (isinstance(self.stride, int) and not isinstance(self.stride, bool) and self.stride >= 1):
+            raise ValueError(f"overlap.stride must be an integer >= 1, got {self.stride!r}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True, slots=True)
 class AlignConfig:
     """Submap-to-submap alignment: view aligner, two-stage Procrustes, refinements."""
 
@@ -215,6 +253,7 @@ class AlignConfig:
     """With ``pose_graph``: also search each submap for its own revisits (encoding similarity +
     the same geometric verification) and add them as loop edges."""
     pose_graph_config: PoseGraphConfig = field(default_factory=PoseGraphConfig)
+    overlap: OverlapConfig = field(default_factory=OverlapConfig)
     max_pairs_tried: int = 3
     """Verified candidate pairs tried (best first) before an alignment is declared failed."""
     device: str = "cpu"

@@ -681,6 +681,19 @@ class GlobalMap:
     def pairs(self) -> list[dict]:
         return [r.to_dict() for r in self.results]
 
+    def overlap_graph(self):
+        """Predicted overlap of every keyframe pair of two merged agents (server/overlap.py):
+        keyframe poses in the reference frame, depth rendered from each submap's Gaussians."""
+        from .overlap import keyframe_overlaps
+
+        names = self.merged
+        subs = {n: self.submaps[n] for n in names}
+        depths = {n: (np.stack([s.keyframe_depth(k) for k in range(len(s))]) if len(s)
+                      else np.zeros((0,) + s.images.shape[1:3], np.float32)) for n, s in subs.items()}
+        return keyframe_overlaps({n: self.keyframe_poses(n) for n in names}, depths,
+                                 {n: s.intrinsics for n, s in subs.items()},
+                                 {n: s.timestamps for n, s in subs.items()}, self.config.overlap)
+
     def agent_index(self) -> dict[str, int]:
         """File index per agent: the number in names like 'agent_3', else the arrival order."""
         out, used = {}, set()
@@ -698,8 +711,9 @@ class GlobalMap:
         return out
 
     def save(self, out_dir: str | Path) -> dict:
-        """Write global_map.ply, global/agent_<i>.txt (TUM, reference frame), pairs.json and a
-        summary.json (sizes, pending, ATE, configs). Returns the summary."""
+        """Write global_map.ply, global/agent_<i>.txt (TUM, reference frame), pairs.json,
+        overlaps.csv (when ``config.overlap.enabled``) and a summary.json (sizes, pending, ATE,
+        configs). Returns the summary."""
         from cgsim.datasets.tum import write_tum_trajectory
 
         out = Path(out_dir)
@@ -717,6 +731,14 @@ class GlobalMap:
                    "global_ate_rmse_m": None if a is None else float(a.rmse),
                    "pose_graph": self.pose_graph_info if self.config.pose_graph else None,
                    "align_config": self.config.to_dict(), "merge_config": self.merge_config.to_dict()}
+        oc = self.config.overlap
+        if oc.enabled:
+            from .overlap import write_overlaps
+
+            g = self.overlap_graph()
+            write_overlaps(out / "overlaps.csv", g, comment=f"merged agents: {', '.join(self.merged)}")
+            summary["overlaps"] = {"file": "overlaps.csv", "pairs": len(g), "overlapping": g.count_at(oc.threshold),
+                                   "threshold": oc.threshold, "seconds": g.seconds}
         (out / "pairs.json").write_text(json.dumps(self.pairs(), indent=1))
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
         return summary

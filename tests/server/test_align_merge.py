@@ -77,6 +77,21 @@ def test_chain_with_pending_retry_and_outputs(subs, tmp_path):
         assert len(lines) == 7
     pairs = json.loads((tmp_path / "pairs.json").read_text())
     assert [p["merged"] for p in pairs] == [False, True, True]
+    # the overlap graph: the merged poses predict what the true poses and depths give
+    from cgsim.models.place_recognition import covisibility_symmetric
+    from server.overlap import read_overlaps
+
+    g = read_overlaps(tmp_path / "overlaps.csv")
+    assert summary["overlaps"]["pairs"] == len(g) > 0
+    assert np.all(np.diff(g.overlap) <= 0)  # largest first
+    oc = cfg.overlap
+    for a, ta, b, tb, o in zip(g.agent_a, g.t_a, g.agent_b, g.t_b, g.overlap):
+        assert a != b
+        i, j = int(round(ta / 0.5)), int(round(tb / 0.5))
+        sa, sb = subs[a], subs[b]
+        want = covisibility_symmetric(sa.T_world_cam_gt[i], sa.depths[i], sb.T_world_cam_gt[j], sb.depths[j],
+                                      sa.intrinsics.K, rel_tol=oc.rel_tol, abs_tol=oc.abs_tol_m, stride=oc.stride)
+        assert o == pytest.approx(want, abs=0.1), (a, ta, b, tb)
 
 
 def test_default_direct_alignment_reports_a_small_depth_sensitivity(subs):

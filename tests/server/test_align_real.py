@@ -15,6 +15,10 @@ from server.merge import GlobalMap, align_submaps, pose_error
 pytestmark = pytest.mark.slow
 
 
+TRUE_DEPTH: dict = {}
+"""(drift, seed) -> per agent the rendered true depth [K, H, W] of its keyframes (for scoring)."""
+
+
 @functools.lru_cache(maxsize=None)
 def real_submaps(drift=(0.003, 0.1), seed=0):
     from cgsim.models.depth import get_depth_model
@@ -36,6 +40,7 @@ def real_submaps(drift=(0.003, 0.1), seed=0):
         imgs = [f.rgb for f, _ in frames]
         Tgt = np.stack([g.T_world_cam for _, g in frames])
         deps = [dm.estimate(f.rgb, intr.K, gt_depth=g.depth).depth for f, g in frames]
+        TRUE_DEPTH.setdefault((drift, seed), []).append(np.stack([g.depth for _, g in frames]))
         T = [se3_inverse(Tgt[0]) @ Tgt[0]]  # submap frame = first camera, drifting odometry
         for k in range(1, len(Tgt)):
             n = np.r_[rng.normal(0, drift[0], 3), np.deg2rad(rng.normal(0, drift[1], 3))]
@@ -77,3 +82,31 @@ def test_rendered_depth_matches_submap_geometry():
     d = s0.keyframe_depth(0)
     assert d.shape == s0.images.shape[1:3] and (d > 0).mean() > 0.8
     assert np.all((d == 0) | (d >= 0.3))
+
+
+def test_overlap_graph_of_real_renders_agrees_with_the_true_covisibility():
+    # the merged poses and the depth rendered from each submap's Gaussians predict which
+    # keyframe pairs of the two agents see the same surfaces (ground truth: true poses, depth)
+    from cgsim.models.covisibility import symmetric_covisibility_matrix
+    from cgsim.models.place_recognition import precision_recall
+
+    s0, s1 = real_submaps()
+    gm = GlobalMap()
+    gm.add(s0)
+    gm.add(s1)
+    g = gm.overlap_graph()
+    D0, D1 = TRUE_DEPTH[((0.003, 0.1), 0)]
+    G = symmetric_covisibility_matrix(s0.T_world_cam_gt, D0, s0.intrinsics, s1.T_world_cam_gt, D1, s1.intrinsics,
+                                      stride=4)
+    P = np.zeros_like(G)
+    for a, ta, b, tb, o in zip(g.agent_a, g.t_a, g.agent_b, g.t_b, g.overlap):
+        assert (a, b) == ("agent_0", "agent_1")
+        P[np.argmin(abs(s0.timestamps - ta)), np.argmin(abs(s1.timestamps - tb))] = o
+    positive = G >= 0.3
+    assert 5 <= positive.sum() < positive.size, positive.sum()
+    sel = P >= gm.config.overlap.threshold
+    assert (sel & positive).sum() / sel.sum() >= 0.9      # precision of the overlapping cut
+    assert (sel & positive).sum() / positive.sum() >= 0.8  # and its recall
+    p, r, _ = precision_recall(P.ravel(), positive.ravel())
+    assert p[r >= 0.6].max() >= 0.9
+    assert np.corrcoef(P.ravel(), G.ravel())[0, 1] > 0.95
