@@ -259,6 +259,23 @@ def _keyframe_pairs(run_dir: Path, names: list[str], per_agent: int = 3):
 
 
 # ------------------------------------------------------------------------------ report
+def _overlap_lines(o: dict) -> list[str]:
+    """The overlap graph's scores (metrics["overlaps"]) as a short paragraph."""
+    if "error" in o:
+        return [f"Cross-agent overlaps: not scored ({o['error']}).", ""]
+    if "at_threshold" not in o:
+        return []
+    at = o["at_threshold"]
+    text = (f"Cross-agent overlaps (`overlaps.csv`, from the merged map): {o['predicted_pairs']} keyframe pairs "
+            f"predicted, {at['true_positives']} of the {o['covisible']} truly covisible ones found at overlap >= "
+            f"{o['threshold']:g} (precision {fmt(at['precision'])}, recall {fmt(at['recall'])}); ranked, precision "
+            f"{fmt(o.get('precision_at_recall_0.6'))} at recall 0.6")
+    c = o.get("cosine")
+    if c:
+        text += f" (keyframe encodings alone: {fmt(c['precision_at_recall_0.6'])})"
+    return [text + ". Ground truth and definitions: docs/place_recognition.md.", ""]
+
+
 def write_report(run_dir: str | Path, metrics: dict | None = None, *, figures: bool = True) -> Path:
     """Write ``run_dir/report.md`` (and the figures unless ``figures=False``); returns its path."""
     run_dir = Path(run_dir)
@@ -295,6 +312,7 @@ def write_report(run_dir: str | Path, metrics: dict | None = None, *, figures: b
         lines += [str(metrics.get("merge_note") or "No submap pairs were aligned."), ""]
     if metrics.get("pending"):
         lines += ["Not merged: " + "; ".join(f"`{k}`: {v}" for k, v in metrics["pending"].items()), ""]
+    lines += _overlap_lines(metrics.get("overlaps") or {})
     lines += ["## Figures", ""]
     captions = {"before": "Top view before alignment: each agent alone, SE(3)-aligned to its own ground truth",
                 "after": "Top view after alignment: merged keyframes in the global map, one SE(3) fit",

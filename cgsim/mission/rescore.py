@@ -389,6 +389,24 @@ def score_global(run_dir: str | Path, names: list[str]) -> dict:
     return out
 
 
+def _score_overlaps(run_dir: Path, names: list[str], facts: dict) -> dict:
+    """The server's overlaps.csv against ground truth (cgsim/mission/overlap_score.py); a damaged
+    file gives an error entry, not a failed scoring."""
+    from cgsim.mission.overlap_score import COVISIBLE, score_overlaps
+
+    thr = COVISIBLE
+    sp = run_dir / "summary.json"
+    if sp.is_file():
+        try:
+            thr = float(json.loads(sp.read_text())["align_config"]["overlap"]["threshold"])
+        except (ValueError, KeyError, TypeError):
+            pass  # an older run: the default cut
+    try:
+        return score_overlaps(run_dir, names, {n: facts["agents"][n]["camera"] for n in names}, threshold=thr)
+    except (ValueError, OSError, KeyError) as exc:
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
 def score_run(run_dir: str | Path) -> dict:
     """The full metrics.json dict of a run folder (schema in docs/missions.md)."""
     run_dir = Path(run_dir)
@@ -417,6 +435,7 @@ def score_run(run_dir: str | Path) -> dict:
         metrics["agents"][n] = m
     g = score_global(run_dir, names)
     metrics.update(g)
+    metrics["overlaps"] = _score_overlaps(run_dir, names, facts)
     ok = [m["ate_rmse_m"] for m in metrics["agents"].values() if isinstance(m.get("ate_rmse_m"), float)
           and math.isfinite(m["ate_rmse_m"])]
     metrics["mean_agent_ate_rmse_m"] = float(np.mean(ok)) if ok else _nan()

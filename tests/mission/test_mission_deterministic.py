@@ -36,7 +36,8 @@ def test_run_folder_has_everything(tiny_runs):
     for name in ("mission.yaml", "metrics.json", "run.json", "report.md", "recording.rrd", "bandwidth.csv",
                  "agents/agent_0/trajectory.txt", "agents/agent_0/keyframes.txt", "agents/agent_0/map.ply",
                  "agents/agent_1/map.ply", "gt/agent_0.txt", "gt/agent_1.txt", "gt/agent_0_keyframes.npz",
-                 "global_map.ply", "global/agent_0.txt", "summary.json", "pairs.json", "agents/agent_0/imu0/data.csv"):
+                 "global_map.ply", "global/agent_0.txt", "summary.json", "pairs.json", "overlaps.csv",
+                 "agents/agent_0/imu0/data.csv"):
         assert (d / name).is_file(), name
     # the IMU each agent received (EuRoC), over the whole trajectory, for the scale check
     from cgsim.datasets import read_euroc_imu, read_tum_trajectory
@@ -81,6 +82,41 @@ def test_metrics_schema(tiny_runs):
     assert models["depth"] == "simulated" and models["depth_uses_ground_truth"] is True
     assert models["view_alignment"] == "geometric" and models["encoder"] in ("vlad", "tiny-image")
     assert m["server"]["submaps_received"] == 2
+    # the server's overlap graph, scored against the true covisibility of every cross-agent pair
+    o = m["overlaps"]
+    assert "error" not in o and "note" not in o, o
+    n0, n1 = (m["agents"][n]["keyframes"] for n in ("agent_0", "agent_1"))
+    assert o["pairs"] == n0 * n1 and o["covisible"] > 0
+    # at 64x48 agent_1 stays unmerged: the graph is empty and its covisible pairs are misses
+    assert m["merged"] == ["agent_0"] and o["predicted_pairs"] == 0 and o["at_threshold"]["recall"] == 0.0
+    assert o["precision_at_recall_0.6"] == pytest.approx(o["covisible"] / o["pairs"])  # all tied at 0
+    assert set(o["cosine"]) == {"precision_at_recall_0.6", "threshold_at_recall_0.6", "recall_at_precision_0.95",
+                                "average_precision"}
+
+
+def test_overlap_scoring_reads_what_the_server_wrote(tiny_runs, tmp_path):
+    # a copy whose overlaps.csv says the truth: every covisible pair, and nothing else, is found
+    from cgsim.mission.overlap_score import _agent_keyframes, score_overlaps
+    from cgsim.mission.rescore import _gt_at
+    from cgsim.models.covisibility import symmetric_covisibility_matrix
+    from server.overlap import OverlapGraph, write_overlaps
+
+    d = tmp_path / "run"
+    shutil.copytree(tiny_runs[0].run_dir, d)
+    cams = {n: a["camera"] for n, a in json.loads((d / "run.json").read_text())["agents"].items()}
+    A, B = (_agent_keyframes(d, n, _gt_at) for n in ("agent_0", "agent_1"))
+    G = symmetric_covisibility_matrix(A["T"], A["depth"], np.asarray(cams["agent_0"]["K"]), B["T"], B["depth"],
+                                      np.asarray(cams["agent_1"]["K"]), stride=4)
+    ii, jj = np.nonzero(G >= 0.3)
+    assert len(ii) > 0
+    write_overlaps(d / "overlaps.csv", OverlapGraph(("agent_1",) * len(ii), B["t"][jj], ("agent_0",) * len(ii),
+                                                    A["t"][ii], np.round(G[ii, jj], 4)))  # agents swapped: either order
+    o = score_overlaps(d, ["agent_0", "agent_1"], cams)
+    assert o["covisible"] == len(ii) == o["at_threshold"]["true_positives"]
+    assert o["at_threshold"]["false_positives"] == 0 and o["precision_at_recall_0.6"] == 1.0
+    (d / "overlaps.csv").write_text("not,an,overlaps,file\n")
+    from cgsim.mission.rescore import score_run
+    assert "expected the header" in score_run(d)["overlaps"]["error"]
 
 
 def test_report_and_figures_parse_back(tiny_runs):

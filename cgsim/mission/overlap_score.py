@@ -1,0 +1,124 @@
+"""Score a run's cross-agent overlap graph (the server's overlaps.csv) against ground truth.
+
+The ground truth is the place-recognition benchmark's (docs/place_recognition.md): symmetric
+covisibility from the true keyframe poses and the rendered true depth, 5 % / 10 cm depth
+agreement, every 4th pixel; a pair of keyframes of two different agents is covisible at >= 0.3.
+Every cross-agent pair of the agents with ground truth counts, merged or not: a pair the server
+never predicted scores 0, so an agent left unmerged costs recall. For comparison the same pairs
+are also ranked by the cosine of the agents' keyframe encodings (appearance alone).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["score_overlaps", "COVISIBLE"]
+
+COVISIBLE = 0.3
+"""Ground-truth symmetric covisibility at which a keyframe pair counts as covisible."""
+
+
+def _ranking(scores: np.ndarray, positive: np.ndarray) -> dict:
+    from cgsim.models.place_recognition import precision_recall
+
+    p, r, t = precision_recall(scores, positive)
+    ok = r >= 0.6 - 1e-12
+    i = int(np.argmax(np.where(ok, p, -1.0)))
+    good = p >= 0.95
+    return {"precision_at_recall_0.6": float(p[i]), "threshold_at_recall_0.6": float(t[i]),
+            "recall_at_precision_0.95": float(r[good].max()) if good.any() else 0.0,
+            "average_precision": float(np.sum(np.diff(np.r_[0.0, r]) * p))}
+
+
+def _agent_keyframes(run_dir: Path, name: str, gt_at) -> dict | None:
+    """Keyframe stamps, true poses, true depth and encodings of one agent, or None without them."""
+    kp = run_dir / "agents" / name / "keyframes.npz"
+    gp = run_dir / "gt" / f"{name}_keyframes.npz"
+    if not kp.is_file() or not gp.is_file():
+        return None
+    from cgsim.mission.rescore import _load_npz
+
+    z = _load_npz(kp, ("index", "t"))
+    g = _load_npz(gp, ("index", "depth"))
+    if not np.array_equal(z["index"], g["index"]):
+        raise ValueError(f"{gp}: its keyframe indices differ from {kp}'s")
+    t = np.asarray(z["t"], dtype=np.float64)
+    depth = np.asarray(g["depth"], dtype=np.float32)
+    if depth.ndim != 3 or len(depth) != len(t):
+        raise ValueError(f"{gp}: depth has shape {depth.shape}, expected one [H, W] map per keyframe ({len(t)})")
+    try:
+        enc = np.asarray(_load_npz(kp, ("encodings",))["encodings"], dtype=np.float64)
+    except ValueError:  # no encodings (an agent without encoder): no cosine baseline
+        enc = None
+    if enc is not None and (enc.ndim != 2 or len(enc) != len(t)):
+        enc = None
+    T = gt_at(run_dir, name, t)
+    if T is None or len(t) == 0:
+        return None
+    return {"t": t, "T": T, "depth": depth, "enc": enc}
+
+
+def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, threshold: float = COVISIBLE) -> dict:
+    """Precision/recall of overlaps.csv (``threshold``: the server's overlapping cut) and of its
+    ranking (precision at recall 0.6, recall at precision 0.95, AP) over every cross-agent
+    keyframe pair; ``cameras``: per agent the run.json camera mapping (its ``K``)."""
+    from cgsim.mission.rescore import _gt_at
+    from cgsim.models.covisibility import symmetric_covisibility_matrix
+    from server.overlap import read_overlaps
+
+    run_dir = Path(run_dir)
+    path = run_dir / "overlaps.csv"
+    if not path.is_file():
+        return {"note": "no overlaps.csv (no merge, an older run, or overlap.enabled off)"}
+    graph = read_overlaps(path)
+    kf = {}
+    for n in names:
+        d = _agent_keyframes(run_dir, n, _gt_at)
+        if d is not None:
+            kf[n] = d
+    if len(kf) < 2:
+        return {"note": "fewer than two agents with keyframes and ground truth"}
+    agents = list(kf)
+    index = {n: {round(float(t), 4): i for i, t in enumerate(kf[n]["t"])} for n in agents}
+    blocks = {}
+    for ia, a in enumerate(agents):
+        for b in agents[ia + 1:]:
+            A, B = kf[a], kf[b]
+            Ka, Kb = np.asarray(cameras[a]["K"], float), np.asarray(cameras[b]["K"], float)
+            G = symmetric_covisibility_matrix(A["T"], A["depth"], Ka, B["T"], B["depth"], Kb, stride=4)
+            blocks[(a, b)] = (G, np.zeros_like(G))
+    found = 0
+    for a, ta, b, tb, o in zip(graph.agent_a, graph.t_a, graph.agent_b, graph.t_b, graph.overlap):
+        if (a, b) not in blocks:
+            a, ta, b, tb = b, tb, a, ta
+        i, j = index.get(a, {}).get(round(float(ta), 4)), index.get(b, {}).get(round(float(tb), 4))
+        if (a, b) in blocks and i is not None and j is not None:
+            blocks[(a, b)][1][i, j] = o
+            found += 1
+    gt = [G.ravel() for G, _ in blocks.values()]
+    pred = [P.ravel() for _, P in blocks.values()]
+    cos = [(kf[a]["enc"] @ kf[b]["enc"].T).ravel() for a, b in blocks
+           if kf[a]["enc"] is not None and kf[b]["enc"] is not None and kf[a]["enc"].shape[1] == kf[b]["enc"].shape[1] > 0]
+    gt, pred = np.concatenate(gt), np.concatenate(pred)
+    positive = gt >= COVISIBLE
+    out: dict = {"file": "overlaps.csv", "agents": agents, "pairs": int(gt.size), "covisible": int(positive.sum()),
+                 "predicted_pairs": len(graph), "predicted_pairs_matched": int(found), "threshold": float(threshold),
+                 "ground_truth": f"symmetric covisibility (mean of both directions) >= {COVISIBLE}, true poses "
+                                 "and depth, 5 % / 10 cm depth agreement, stride 4"}
+    if found < len(graph):
+        out["note"] = (f"{len(graph) - found} rows of overlaps.csv name keyframes or agents this run's files do "
+                       "not have (ignored)")
+    sel = pred >= threshold
+    tp = int(np.sum(sel & positive))
+    fp = int(np.sum(sel & ~positive))
+    out["at_threshold"] = {"true_positives": tp, "false_positives": fp,
+                           "precision": tp / (tp + fp) if tp + fp else math.nan,
+                           "recall": tp / int(positive.sum()) if positive.any() else math.nan}
+    if positive.any():
+        out.update(_ranking(pred, positive))
+        if len(cos) == len(blocks):  # every agent has encodings: the appearance-only ranking of the same pairs
+            out["cosine"] = _ranking(np.concatenate(cos), positive)
+    return out
