@@ -18,13 +18,24 @@ a realism preset dropped this frame: the camera delivered nothing, skip it).
 Actions: agents on scripted trajectories take the empty action (a ``Box`` of shape (0,));
 agents listed in ``driven`` take a velocity command ``[v_forward, v_left, yaw_rate]``
 (m/s, m/s, rad/s) in their own heading frame, executed smoothly over the frame and
-stopped at obstacles (see :class:`cgsim.sim.driven.DrivenTrajectory`).
+stopped at obstacles (see :class:`cgsim.sim.driven.DrivenTrajectory`). A driven agent
+left out of a step's actions holds its last command (stands still before its first one).
+An action for a name that is not a live agent, or a non-empty action for a scripted agent,
+is a ValueError; stepping after the episode ended (``env.agents`` empty) is a RuntimeError.
+
+Seeding: ``reset(seed=s)`` sets the seed that this and later resets use (default
+``config.seed``); ``reset()`` without a seed replays the same episode rather than drawing a
+new one, because the whole recording is a pure function of the config and seed.
+
+Rendering: ``render_mode="rgb_array"`` makes ``render()`` return the agents' last images
+side by side (uint8 [H, N*W, 3]); with ``render_mode=None`` it warns and returns None
+(Gymnasium's rule).
 """
 
 from __future__ import annotations
 
-import functools
 import math
+import warnings
 
 import numpy as np
 from gymnasium import spaces
@@ -46,6 +57,9 @@ class CgsimParallelEnv(ParallelEnv):
         if unknown:
             raise ValueError(f"driven: unknown agents {sorted(unknown)}; agents are {self.possible_agents}")
         self.driven = tuple(driven)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode: expected None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
         self.render_mode = render_mode
         self.agents: list[str] = []
         self._world: World | None = None
@@ -53,10 +67,24 @@ class CgsimParallelEnv(ParallelEnv):
         self._k = 0
         self._max_imu = int(math.ceil(config.imu_rate_hz / config.fps)) + 2
         self._last_rgb: dict[str, np.ndarray] = {}
+        self._last_cmd: dict[str, np.ndarray] = {}
+        # Per instance, not functools.lru_cache on the method: a class-level cache keyed on
+        # self kept every env (and its GL context) alive for the life of the process.
+        self._obs_spaces: dict[str, spaces.Space] = {}
+        self._act_spaces: dict[str, spaces.Space] = {}
+
+    def _check_agent(self, agent: str) -> None:
+        if agent not in self.possible_agents:
+            raise ValueError(f"unknown agent {agent!r}; agents are {self.possible_agents}")
 
     # ---------------------------------------------------------------- spaces
-    @functools.lru_cache(maxsize=None)
     def observation_space(self, agent: str) -> spaces.Space:
+        if agent not in self._obs_spaces:
+            self._check_agent(agent)
+            self._obs_spaces[agent] = self._make_observation_space()
+        return self._obs_spaces[agent]
+
+    def _make_observation_space(self) -> spaces.Space:
         c, m = self.config, self._max_imu
         return spaces.Dict({
             "rgb": spaces.Box(0, 255, (c.height, c.width, 3), np.uint8),
@@ -68,12 +96,15 @@ class CgsimParallelEnv(ParallelEnv):
             "imu_count": spaces.Discrete(m + 1),
         })
 
-    @functools.lru_cache(maxsize=None)
     def action_space(self, agent: str) -> spaces.Space:
-        if agent in self.driven:
-            hi = np.array([MAX_SPEED, MAX_SPEED, MAX_YAW_RATE], dtype=np.float32)
-            return spaces.Box(-hi, hi, dtype=np.float32)
-        return spaces.Box(0.0, 0.0, (0,), np.float32)
+        if agent not in self._act_spaces:
+            self._check_agent(agent)
+            if agent in self.driven:
+                hi = np.array([MAX_SPEED, MAX_SPEED, MAX_YAW_RATE], dtype=np.float32)
+                self._act_spaces[agent] = spaces.Box(-hi, hi, dtype=np.float32)
+            else:
+                self._act_spaces[agent] = spaces.Box(0.0, 0.0, (0,), np.float32)
+        return self._act_spaces[agent]
 
     # ---------------------------------------------------------------- api
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -84,17 +115,35 @@ class CgsimParallelEnv(ParallelEnv):
         self._world = World(self.config.with_(seed=self._seed), driven=self.driven)
         self.agents = list(self.possible_agents)
         self._k = 0
+        self._last_cmd = {}
+        self._last_rgb = {}
         return self._observe_all()
 
     def step(self, actions: dict):
         if self._world is None:
             raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("the episode is over (env.agents is empty): call reset()")
+        stray = sorted(set(actions) - set(self.agents))
+        if stray:
+            raise ValueError(f"actions for {stray}, which are not live agents; live agents are {self.agents}")
+        for name, act in actions.items():
+            if name not in self.driven and act is not None and np.size(act) != 0:
+                raise ValueError(f"action for {name}: a scripted agent takes the empty action (shape (0,)), "
+                                 f"got {np.asarray(act).shape}; only agents in driven={self.driven} take commands")
         for name in self.driven:
-            if name in self.agents and name in actions:
+            if name not in self.agents:
+                continue
+            if name in actions:
                 cmd = np.asarray(actions[name], dtype=np.float64).reshape(-1)
                 if cmd.shape != (3,) or not np.all(np.isfinite(cmd)):
                     raise ValueError(f"action for {name}: expected 3 finite numbers [v_forward, v_left, yaw_rate], got {cmd}")
-                self._world.command(self.possible_agents.index(name), cmd, self._k)
+            else:
+                # Without a command the driven trajectory ends at frame k and frame k + 1 has
+                # no motion (nor IMU) behind it; hold the last command instead.
+                cmd = self._last_cmd.get(name, np.zeros(3))
+            self._world.command(self.possible_agents.index(name), cmd, self._k)
+            self._last_cmd[name] = cmd
         self._k += 1
         obs, infos = self._observe_all()
         last = self._k >= self._world.n_frames - 1
@@ -132,6 +181,10 @@ class CgsimParallelEnv(ParallelEnv):
         return obs, infos
 
     def render(self):
+        if self.render_mode is None:
+            warnings.warn("render() called with render_mode=None; make the env with render_mode='rgb_array'",
+                          stacklevel=2)
+            return None
         if not self._last_rgb:
             return None
         return np.concatenate([self._last_rgb[a] for a in self.possible_agents if a in self._last_rgb], axis=1)
@@ -140,6 +193,8 @@ class CgsimParallelEnv(ParallelEnv):
         if self._world is not None:
             self._world.close()
             self._world = None
+        self._last_rgb = {}
+        self.agents = []
 
     @property
     def world(self) -> World:

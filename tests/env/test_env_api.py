@@ -79,3 +79,79 @@ def test_bad_arguments_name_the_problem():
         parallel_env(agents=3, profile=["square", "square"])
     with pytest.raises(ValueError, match="driven"):
         parallel_env(driven=("nobody",))
+
+
+def test_driven_agent_left_out_of_actions_holds_its_last_command():
+    """Before the fix a driven agent missing from a step's actions crashed the next frame's
+    IMU synthesis (its trajectory ended at the previous frame)."""
+    v = np.array([0.5, 0.0, 0.2], np.float32)
+    poses = {}
+    for plan in ("explicit", "held"):
+        env = small_env(agents=["desk-sweep"], driven=("agent_0",), duration_s=1.0, noise=False, shake=False)
+        _, infos = env.reset(seed=0)
+        T0 = infos["agent_0"]["T_world_cam"]
+        _, _, _, _, infos = env.step({})  # no command yet: stands still
+        np.testing.assert_allclose(infos["agent_0"]["T_world_cam"], T0, atol=1e-12)
+        env.step({"agent_0": v})
+        obs, _, _, _, infos = env.step({"agent_0": v} if plan == "explicit" else {})
+        assert obs["agent_0"]["imu_count"] == 20
+        poses[plan] = infos["agent_0"]["T_world_cam"]
+        # What the frame showed is what the world's ground truth says afterwards.
+        np.testing.assert_allclose(env.world.pose(0, 0.3), poses[plan], atol=1e-12)
+        env.close()
+    np.testing.assert_allclose(poses["held"], poses["explicit"], atol=1e-12)
+
+
+def test_bad_actions_and_agent_names_are_errors():
+    env = small_env()
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="agent_9"):
+        env.step({"agent_9": np.zeros(0, np.float32)})
+    with pytest.raises(ValueError, match="scripted agent"):
+        env.step({"agent_0": np.ones(3, np.float32)})
+    with pytest.raises(ValueError, match="unknown agent 'nobody'"):
+        env.observation_space("nobody")
+    with pytest.raises(ValueError, match="unknown agent 'nobody'"):
+        env.action_space("nobody")
+    env.step({"agent_0": None})  # None and the empty array are both "no action"
+    while env.agents:
+        env.step({a: env.action_space(a).sample() for a in env.agents})
+    with pytest.raises(RuntimeError, match="episode is over"):
+        env.step({})
+    env.close()
+    env.close()  # closing twice is harmless
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({})
+
+
+def test_render_modes():
+    with pytest.raises(ValueError, match="render_mode"):
+        small_env(render_mode="human")
+    env = small_env(render_mode="rgb_array")
+    assert env.render() is None  # nothing rendered before reset
+    env.reset(seed=0)
+    img = env.render()
+    assert img.shape == (24, 64, 3) and img.dtype == np.uint8  # two agents side by side
+    env.close()
+    assert env.render() is None
+    env = small_env()
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert env.render() is None
+    env.close()
+
+
+def test_an_env_dropped_without_close_is_freed():
+    """The spaces used to be cached by functools.lru_cache on the methods, which held every
+    env (and its World's GL context) for the life of the process."""
+    import gc
+    import weakref
+
+    env = small_env()
+    env.reset(seed=0)
+    env.observation_space("agent_0"), env.action_space("agent_0")
+    assert env.observation_space("agent_0") is env.observation_space("agent_0")  # still cached
+    ref = weakref.ref(env)
+    del env
+    gc.collect()
+    assert ref() is None
