@@ -40,7 +40,13 @@ USER_SCENE_SUFFIXES = (".xml",) + MESH_SUFFIXES
 
 def is_user_scene(name: str) -> bool:
     """True when ``--scene`` names a file rather than a built-in scene: an existing path
-    or a name ending in .xml/.obj/.glb/.gltf/.ply/.stl/.off."""
+    or a name ending in .xml/.obj/.glb/.gltf/.ply/.stl/.off. A built-in name (``office``,
+    ``apartment-3``) is never a path, even when the working directory holds a folder of
+    that name (``cgsim dataset --scene office --out office`` makes one)."""
+    from .scenes import _BUILTIN, _PROCEDURAL
+
+    if name in _BUILTIN or _PROCEDURAL.match(name):
+        return False
     return os.path.exists(name) or name.lower().endswith(USER_SCENE_SUFFIXES)
 
 
