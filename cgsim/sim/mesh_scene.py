@@ -392,6 +392,11 @@ def _band_polygons(mesh, lo: float, hi: float) -> list[np.ndarray]:
     return out
 
 
+#: Largest free-space grid navmap_from_mesh builds (~20 bytes a cell while it works): a
+#: 250 x 250 m footprint at 5 cm; the built-in hall (24 x 34 m) is 0.33 M cells.
+MAX_NAVMAP_CELLS = 25_000_000
+
+
 def navmap_from_mesh(mesh, resolution: float = 0.05, margin: float = 0.35,
                      band: tuple[float, float] = (0.3, 2.0), camera_height: float = 1.4,
                      n_rooms: int = 6, room_separation: float = 2.0, name: str = "mesh") -> NavMap:
@@ -420,6 +425,15 @@ def navmap_from_mesh(mesh, resolution: float = 0.05, margin: float = 0.35,
                              f"for a handheld camera")
     cam_z = min(fz + camera_height, 0.5 * (lo + hi) if top - fz < camera_height + 0.3 else np.inf)
     (xmin, ymin, _), (xmax, ymax, _) = mesh.bounds
+    cells = (math.ceil((xmax - xmin) / resolution) + 4) * (math.ceil((ymax - ymin) / resolution) + 4)
+    if cells > MAX_NAVMAP_CELLS:
+        # A mesh in millimetres reads as kilometres: its grid would take tens of GB and the
+        # process would be killed for memory instead of hearing why.
+        raise MeshSceneError(f"{name}: the footprint is {xmax - xmin:.4g} x {ymax - ymin:.4g} m, too large for a "
+                             f"free-space grid at {resolution} m ({cells:.3g} cells, at most {MAX_NAVMAP_CELLS:.3g}); "
+                             f"scene files are read in metres: re-export a file in millimetres or centimetres in "
+                             f"metres (trimesh: mesh.apply_scale(0.001)); load_user_scene(path, scale=...) "
+                             f"rescales for Python use only")
     grid = _Grid(xmin, ymin, xmax, ymax, resolution, pad=2)
     occ = grid.fill(_band_polygons(mesh, lo, hi))
     occ = ndimage.binary_dilation(occ, structure=np.ones((3, 3), bool))  # cover every touched cell
