@@ -234,3 +234,28 @@ def test_a_mission_names_a_user_scene_file(files, tmp_path):
     (tmp_path / "bad.yaml").write_text(text.format(scene="gone.obj"))
     with pytest.raises(MissionError, match="gone.obj"):
         load_mission(str(tmp_path / "bad.yaml"))
+
+
+def test_builtin_scene_names_win_over_same_named_folders(tmp_path, monkeypatch):
+    """`cgsim dataset --scene office --out office` leaves a folder named office; the next
+    --scene office used to be read as that (unsupported, suffix-less) file."""
+    (tmp_path / "office").mkdir()
+    (tmp_path / "apartment-3").mkdir()
+    monkeypatch.chdir(tmp_path)
+    assert not is_user_scene("office") and not is_user_scene("apartment-3")
+    assert is_user_scene(str(tmp_path / "office"))  # an explicit path stays a path
+    from cgsim.sim.scenes import load_scene
+
+    assert load_scene("office").name == "office"
+
+
+def test_a_mesh_in_millimetres_is_a_clear_error_not_an_out_of_memory_kill(tmp_path):
+    """A 4 x 5 m room written in millimetres reads as 4 x 5 km: the 5 cm free-space grid
+    (8e9 cells) took tens of GB before the size check."""
+    m = room_mesh(inner=False)
+    m.apply_scale(1000.0)
+    m.export(tmp_path / "room_mm.ply")
+    with pytest.raises(MeshSceneError, match=r"room_mm.ply: the footprint is 4201 x 5201 m.*read in metres"):
+        load_user_scene(tmp_path / "room_mm.ply")
+    scene = load_user_scene(tmp_path / "room_mm.ply", scale=0.001)
+    assert np.allclose(scene.size, (4.2, 5.2, 2.6), atol=1e-6)
