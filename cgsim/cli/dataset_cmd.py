@@ -9,7 +9,7 @@ DEFAULT_PROFILE = "room-tour"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scene", default="apartment", help="scene name (see `cgsim scenes`) or apartment-<seed>")
+    p.add_argument("--scene", default="apartment", help="scene name (see `cgsim scenes`), apartment-<seed>, or the path of an MJCF (.xml) or mesh (.obj/.glb/.gltf/.ply/.stl/.off) file (docs/realism.md)")
     p.add_argument("--agents", type=int, default=1, help="number of agents (default 1)")
     p.add_argument("--profile", default=None,
                    help="motion profile for every agent, or a comma list, one per agent (square, fast-straight, "
