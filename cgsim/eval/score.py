@@ -66,9 +66,18 @@ def score_trajectory(t_est: np.ndarray, T_est: np.ndarray, t_ref: np.ndarray, T_
     Raises AssociationError when fewer than 3 poses match."""
     from cgsim.eval.trajectory import ALIGN_MODES, AssociationError, associate, ate, rpe, trajectory_diagnostics
 
+    if isinstance(align, str):  # align="sim3" means the one mode, not its letters
+        align = (align,)
     bad = [a for a in align if a not in ALIGN_MODES]
     if bad or not align:
         raise ValueError(f"align: expected some of {', '.join(ALIGN_MODES)}, got {', '.join(bad) or 'none'}")
+    # Checked here, not left to rpe(): its ValueErrors are caught below (a delta longer than
+    # the run keeps the ATE), which turned a typo in the unit into a silent "rpe": {"error"}.
+    if rpe_unit not in ("frames", "m", "s"):
+        raise ValueError(f"rpe_unit: expected 'frames', 'm' or 's', got {rpe_unit!r}")
+    if not (math.isfinite(rpe_delta) and rpe_delta > 0) or (rpe_unit == "frames" and rpe_delta != int(rpe_delta)):
+        raise ValueError(f"rpe_delta: expected a positive {'whole number of frames' if rpe_unit == 'frames' else rpe_unit}, "
+                         f"got {rpe_delta!r}")
     t_est = np.asarray(t_est, dtype=np.float64)
     t_ref = np.asarray(t_ref, dtype=np.float64)
     i_est, i_ref = associate(t_est, t_ref, max_dt=max_dt, offset=offset)

@@ -200,6 +200,8 @@ def alignment_transform(
     if align == "origin":
         return T_ref[0] @ se3_inverse(T_est[0]), 1.0
     n = len(T_est) if n_align is None else int(n_align)
+    if n_align is None and n < 3:
+        raise ValueError(f"{align} alignment needs at least 3 associated poses, got {n}")
     if not 3 <= n <= len(T_est):
         raise ValueError(f"n_align must be in [3, {len(T_est)}] for {align} alignment, got {n}")
     S = umeyama_alignment(T_est[:n, :3, 3], T_ref[:n, :3, 3], with_scale=(align == "sim3"))

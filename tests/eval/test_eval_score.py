@@ -307,3 +307,21 @@ def test_json_file_holds_the_printed_numbers(agent_dir, tmp_path, capsys):
     m = json.loads(out.read_text())
     assert m["estimate_poses"] == 120 and m["association"]["method"].startswith("nearest stamp")
     assert "NaN" not in out.read_text()
+
+
+def test_python_api_arguments_checked_up_front():
+    """align="sim3" is one mode (it was iterated letter by letter: "got s, i, m, 3"); a bad RPE unit
+    or step is an error (it was swallowed into rpe["error"] with the ATE returned as if all went well)."""
+    t, T = smooth_trajectory(30, seed=1)
+    T2 = T.copy()
+    T2[:, :3, 3] *= 2.0  # a pure scale error: Sim(3) aligns it exactly, with scale 1/2
+    out = score_trajectory(t, T2, t, T, align="sim3")
+    assert out["ate_rmse_sim3_m"] < 1e-9 and abs(out["sim3_scale"] - 0.5) < 1e-9
+    assert "ate_rmse_m" not in out
+    with pytest.raises(ValueError, match="rpe_unit: expected 'frames', 'm' or 's', got 'sec'"):
+        score_trajectory(t, T, t, T, rpe_unit="sec")
+    with pytest.raises(ValueError, match="rpe_delta: expected a positive whole number of frames, got 1.5"):
+        score_trajectory(t, T, t, T, rpe_delta=1.5)
+    with pytest.raises(ValueError, match="rpe_delta"):
+        score_trajectory(t, T, t, T, rpe_delta=0.0, rpe_unit="m")
+    assert score_trajectory(t, T, t, T, rpe_delta=0.5, rpe_unit="s")["rpe"]["trans_rmse_m"] < 1e-12

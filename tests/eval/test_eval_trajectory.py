@@ -511,3 +511,14 @@ def test_apply_alignment_keeps_rotations_for_a_vanishing_scale():
     np.testing.assert_allclose(out[1, :3, 3], 0.0, atol=1e-100)
     with pytest.raises(ValueError, match="no positive finite scale"):
         apply_alignment(T, np.zeros((4, 4)))
+
+
+def test_too_few_poses_to_align_says_so():
+    """It said "n_align must be in [3, 1]" though no n_align was given."""
+    from cgsim.eval import ate
+
+    _, T = smooth_trajectory(2, seed=0)
+    for mode in ("se3", "sim3"):
+        with pytest.raises(ValueError, match=f"{mode} alignment needs at least 3 associated poses, got 2"):
+            ate(T, T, align=mode)
+    assert ate(T, T, align="origin").rmse < 1e-12  # one pose is enough to anchor at the origin
