@@ -254,8 +254,8 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     if motion_prior is not None:
         cfg = cfg.replace(motion_prior={"kind": motion_prior.replace("-", "_")})
     out = Path(out_dir)
+    seq = load_sequence(dataset_dir)  # first: a bad dataset path leaves no empty out_dir behind
     out.mkdir(parents=True, exist_ok=True)
-    seq = load_sequence(dataset_dir)
     notes = list(seq.notes)  # what the loader assumed or found missing: said, and kept in metrics.json
     if cfg.motion_prior.kind == "imu" and len(seq.imu) == 0:
         notes.append("motion prior 'imu' without IMU samples: it predicts with constant velocity")

@@ -490,3 +490,12 @@ def test_a_paced_run_stopped_after_a_frames_pose_keeps_that_frame_and_its_stream
     assert m["stream"]["rate"] == 50.0 and np.isfinite(m["stream"]["latency_median_s"])
     t, _ = read_tum_trajectory(tmp_path / "o" / "trajectory.txt")
     assert len(t) == 4
+
+
+def test_run_slam_on_a_missing_dataset_leaves_no_output_folder(tmp_path):
+    from agents.runner import run_slam
+    from cgsim.datasets import DatasetFormatError
+
+    with pytest.raises(DatasetFormatError, match="not a folder"):
+        run_slam(tmp_path / "nope", tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
