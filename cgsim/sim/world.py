@@ -167,6 +167,13 @@ class World:
             base = prof.HandShake(base.bob_amplitude * k, base.shake_rot_deg * k, base.shake_trans_m * k,
                                   None, base.sway_amplitude * k, base.step_hz, base.shake_band_hz)
         duration = cfg.duration_s + 0.5  # margin so the last frame's IMU window is covered
+        xmin, xmax, ymin, ymax = self.navmap.extent
+        for a in cfg.agents:
+            # A profile starts *near* start_xy (the nearest free spot), so a point off the map
+            # (another frame, other units) used to be moved silently to somewhere in the scene.
+            if a.start_xy is not None and not (xmin <= a.start_xy[0] <= xmax and ymin <= a.start_xy[1] <= ymax):
+                raise ValueError(f"agent {a.name}: start_xy {tuple(a.start_xy)} is outside scene {cfg.scene!r}, "
+                                 f"whose floor spans x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m")
         trajs: list = [None] * len(cfg.agents)
         auto = [i for i, a in enumerate(cfg.agents) if a.trajectory_file is None and a.start_xy is None]
         if auto:
