@@ -8,6 +8,7 @@ The PettingZoo environment (:mod:`cgsim.env`) and the dataset exporter only read
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -79,6 +80,13 @@ class WorldConfig:
         if len(self.agents) > MAX_AGENTS:
             raise ValueError(f"WorldConfig.agents: at most {MAX_AGENTS} agents (the wire protocol's node ids), "
                              f"got {len(self.agents)}")
+        for key in ("width", "height", "seed"):
+            v = getattr(self, key)
+            # A float width rendered int(width) pixels while K used the float: cx off by half the fraction.
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise ValueError(f"WorldConfig.{key}: expected a whole number, got {v!r}")
+        if self.seed < 0:
+            raise ValueError(f"WorldConfig.seed: expected a non-negative integer (numpy's seeding), got {self.seed}")
         for key in ("width", "height"):
             if not 4 <= getattr(self, key) <= MAX_RENDER_SIDE:
                 raise ValueError(f"WorldConfig.{key}: must be 4..{MAX_RENDER_SIDE} pixels (the offscreen "
