@@ -147,7 +147,7 @@ def write_slam_outputs(out_dir: str | Path, agent: SlamAgent, seq, dataset_dir: 
     metrics.update({"frames": len(t), "keyframes": len(agent.keyframes), "gaussians": len(agent.gmap),
                     "depth_model": agent.cfg.depth.model,
                     "depth_model_uses_ground_truth": bool(getattr(depth_model, "uses_ground_truth", False)),
-                    "motion_prior": agent.motion_prior_kind, "dataset": str(dataset_dir),
+                    "motion_prior": agent.motion_prior_kind, "dataset": str(Path(dataset_dir).absolute()),
                     "dataset_notes": list(seq.notes)})
     (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))
     return metrics
@@ -368,7 +368,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "mapping_schedules": dict(agent.preempt_stats, preempt=bool(cfg.mapping.threaded_preempt))
         if cfg.mapping.threaded else None,
         "mapping_steps": agent.mapper.stats.steps,
-        "dataset": str(dataset_dir),
+        "dataset": str(Path(dataset_dir).absolute()),  # absolute: `cgsim eval OUT` from any folder
         "dataset_notes": notes,
     })
     (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))

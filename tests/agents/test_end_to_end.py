@@ -499,3 +499,17 @@ def test_run_slam_on_a_missing_dataset_leaves_no_output_folder(tmp_path):
     with pytest.raises(DatasetFormatError, match="not a folder"):
         run_slam(tmp_path / "nope", tmp_path / "out", progress=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_a_run_on_a_relative_dataset_path_is_scored_from_any_folder(dataset, tmp_path, monkeypatch):
+    """metrics.json named the dataset as given; from another working folder `cgsim eval OUT`
+    said the relative path "is not a folder here"."""
+    from cgsim.eval import score_slam_output
+
+    monkeypatch.chdir(dataset.parent)
+    cfg = SlamConfig().replace(mapping={"iterations_per_keyframe": 2})
+    m = run_slam(dataset.name, tmp_path / "run", cfg, progress=False, max_frames=4, record=False)
+    assert m["dataset"] == str(dataset)
+    monkeypatch.chdir(tmp_path)
+    scores = score_slam_output(tmp_path / "run")
+    assert scores["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"], abs=1e-6)
