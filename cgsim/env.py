@@ -131,6 +131,7 @@ class CgsimParallelEnv(ParallelEnv):
             if name not in self.driven and act is not None and np.size(act) != 0:
                 raise ValueError(f"action for {name}: a scripted agent takes the empty action (shape (0,)), "
                                  f"got {np.asarray(act).shape}; only agents in driven={self.driven} take commands")
+        cmds = {}  # every command checked before any is applied: a bad one changes nothing
         for name in self.driven:
             if name not in self.agents:
                 continue
@@ -142,6 +143,8 @@ class CgsimParallelEnv(ParallelEnv):
                 # Without a command the driven trajectory ends at frame k and frame k + 1 has
                 # no motion (nor IMU) behind it; hold the last command instead.
                 cmd = self._last_cmd.get(name, np.zeros(3))
+            cmds[name] = cmd
+        for name, cmd in cmds.items():
             self._world.command(self.possible_agents.index(name), cmd, self._k)
             self._last_cmd[name] = cmd
         self._k += 1

@@ -155,3 +155,20 @@ def test_an_env_dropped_without_close_is_freed():
     del env
     gc.collect()
     assert ref() is None
+
+
+def test_a_rejected_step_changes_nothing():
+    """Commands are all checked before any is applied: a NaN for agent_1 used to leave agent_0's
+    command for that frame fixed already (the past of a driven trajectory is immutable)."""
+    v0, v1 = np.array([0.4, 0.0, 0.0], np.float32), np.array([0.0, 0.0, 0.3], np.float32)
+    poses = []
+    for bad_first in (False, True):
+        env = small_env(agents=["desk-sweep", "square"], driven=("agent_0", "agent_1"), noise=False, shake=False)
+        env.reset(seed=0)
+        if bad_first:
+            with pytest.raises(ValueError, match="agent_1"):
+                env.step({"agent_0": -v0, "agent_1": np.array([np.nan, 0, 0], np.float32)})
+        _, _, _, _, infos = env.step({"agent_0": v0, "agent_1": v1})
+        poses.append(infos["agent_0"]["T_world_cam"])
+        env.close()
+    np.testing.assert_array_equal(poses[1], poses[0])
