@@ -147,7 +147,7 @@ def write_slam_outputs(out_dir: str | Path, agent: SlamAgent, seq, dataset_dir: 
     metrics.update({"frames": len(t), "keyframes": len(agent.keyframes), "gaussians": len(agent.gmap),
                     "depth_model": agent.cfg.depth.model,
                     "depth_model_uses_ground_truth": bool(getattr(depth_model, "uses_ground_truth", False)),
-                    "motion_prior": agent.motion_prior_kind, "dataset": str(dataset_dir),
+                    "motion_prior": agent.motion_prior_kind, "dataset": str(Path(dataset_dir).absolute()),
                     "dataset_notes": list(seq.notes)})
     (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))
     return metrics
@@ -254,8 +254,8 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
     if motion_prior is not None:
         cfg = cfg.replace(motion_prior={"kind": motion_prior.replace("-", "_")})
     out = Path(out_dir)
+    seq = load_sequence(dataset_dir)  # first: a bad dataset path leaves no empty out_dir behind
     out.mkdir(parents=True, exist_ok=True)
-    seq = load_sequence(dataset_dir)
     notes = list(seq.notes)  # what the loader assumed or found missing: said, and kept in metrics.json
     if cfg.motion_prior.kind == "imu" and len(seq.imu) == 0:
         notes.append("motion prior 'imu' without IMU samples: it predicts with constant velocity")
@@ -368,7 +368,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         "mapping_schedules": dict(agent.preempt_stats, preempt=bool(cfg.mapping.threaded_preempt))
         if cfg.mapping.threaded else None,
         "mapping_steps": agent.mapper.stats.steps,
-        "dataset": str(dataset_dir),
+        "dataset": str(Path(dataset_dir).absolute()),  # absolute: `cgsim eval OUT` from any folder
         "dataset_notes": notes,
     })
     (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))
