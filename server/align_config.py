@@ -133,6 +133,11 @@ class OverlapConfig:
     stride: int = 8
     """Every stride-th pixel of each keyframe's depth is tested (8: 300 points at 160x120; stride 4
     gives the same ranking on the apartment benchmark at 4x the cost)."""
+    facing: bool = True
+    """Count a pixel only where its surface (normal from the keyframe's depth) faces the other
+    camera: with depth agreement this loose, the two faces of a wall thinner than 30 cm would
+    otherwise be one surface (on the demo, agents on either side of a partition predicted 0.7
+    overlap where they share nothing)."""
     min_overlap: float = 0.05
     """Pairs predicted below this are not written."""
     threshold: float = 0.30
@@ -140,12 +145,21 @@ class OverlapConfig:
     definition; scored against ground truth in a mission's metrics)."""
 
     def __post_init__(self) -> None:
-        for name in ("rel_tol", "abs_tol_m", "min_overlap", "threshold"):
+        import numbers
+
+        for name, hi in (("rel_tol", float("inf")), ("abs_tol_m", float("inf")), ("min_overlap", 1.0),
+                         ("threshold", 1.0)):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v < float("inf")):
-                raise ValueError(f"overlap.{name} must be a finite number >= 0, got {v!r}")
-        if not (isinstance(self.stride, int) and not isinstance(self.stride, bool) and self.stride >= 1):
+            if not (isinstance(v, numbers.Real) and not isinstance(v, bool) and 0 <= v <= hi and v < float("inf")):
+                raise ValueError(f"overlap.{name} must be a finite number in [0, {hi:g}], got {v!r}")
+        if self.threshold < self.min_overlap:
+            raise ValueError(f"overlap.threshold ({self.threshold}) must be >= overlap.min_overlap "
+                             f"({self.min_overlap}): pairs below min_overlap are not written")
+        if not (isinstance(self.stride, numbers.Integral) and not isinstance(self.stride, bool) and self.stride >= 1):
             raise ValueError(f"overlap.stride must be an integer >= 1, got {self.stride!r}")
+        if not isinstance(self.enabled, bool) or not isinstance(self.facing, bool):
+            raise ValueError(f"overlap.enabled and overlap.facing must be true or false, got {self.enabled!r}, "
+                             f"{self.facing!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -731,14 +731,25 @@ class GlobalMap:
                    "global_ate_rmse_m": None if a is None else float(a.rmse),
                    "pose_graph": self.pose_graph_info if self.config.pose_graph else None,
                    "align_config": self.config.to_dict(), "merge_config": self.merge_config.to_dict()}
-        oc = self.config.overlap
-        if oc.enabled:
-            from .overlap import write_overlaps
-
-            g = self.overlap_graph()
-            write_overlaps(out / "overlaps.csv", g, comment=f"merged agents: {', '.join(self.merged)}")
-            summary["overlaps"] = {"file": "overlaps.csv", "pairs": len(g), "overlapping": g.count_at(oc.threshold),
-                                   "threshold": oc.threshold, "seconds": g.seconds}
         (out / "pairs.json").write_text(json.dumps(self.pairs(), indent=1))
+        (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
+        # the overlap graph last: the merge's own outputs are on disk whatever happens to it
+        oc = self.config.overlap
+        path = out / "overlaps.csv"
+        if not oc.enabled:
+            path.unlink(missing_ok=True)  # a file from an earlier save would be scored as this one's
+            return summary
+        from .overlap import OverlapGraph, write_overlaps
+
+        t0 = time.perf_counter()
+        try:
+            g = self.overlap_graph() if len(self.merged) >= 2 else OverlapGraph((), np.zeros(0), (), np.zeros(0),
+                                                                                 np.zeros(0))
+            write_overlaps(path, g, comment=f"merged agents: {', '.join(self.merged)}")
+            summary["overlaps"] = {"file": "overlaps.csv", "pairs": len(g), "overlapping": g.count_at(oc.threshold),
+                                   "threshold": oc.threshold, "seconds": time.perf_counter() - t0}
+        except Exception as exc:  # noqa: BLE001 - a failed graph must not cost the merge its summary
+            path.unlink(missing_ok=True)
+            summary["overlaps"] = {"error": f"{type(exc).__name__}: {exc}"}
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
         return summary

@@ -35,7 +35,7 @@ from cgsim.models.covisibility import symmetric_covisibility_matrix
 from .align_config import OverlapConfig
 
 __all__ = ["OverlapGraph", "OverlapFileError", "keyframe_overlaps", "write_overlaps", "read_overlaps",
-           "OVERLAP_HEADER"]
+           "stamp_key", "OVERLAP_HEADER"]
 
 OVERLAP_HEADER = ("agent_a", "t_a", "agent_b", "t_b", "overlap")
 
@@ -82,7 +82,8 @@ def keyframe_overlaps(poses: dict[str, np.ndarray], depths: dict[str, np.ndarray
             if len(poses[a]) == 0 or len(poses[b]) == 0:
                 continue
             S = symmetric_covisibility_matrix(poses[a], depths[a], intrinsics[a], poses[b], depths[b], intrinsics[b],
-                                              rel_tol=config.rel_tol, abs_tol=config.abs_tol_m, stride=config.stride)
+                                              rel_tol=config.rel_tol, abs_tol=config.abs_tol_m, stride=config.stride,
+                                              facing=config.facing)
             ii, jj = np.nonzero(S >= config.min_overlap)
             rows += [(a, float(stamps[a][i]), b, float(stamps[b][j]), float(S[i, j])) for i, j in zip(ii, jj)]
     if not rows:
@@ -90,6 +91,12 @@ def keyframe_overlaps(poses: dict[str, np.ndarray], depths: dict[str, np.ndarray
     rows.sort(key=lambda r: (-r[4], r[0], r[1], r[2], r[3]))
     return OverlapGraph(tuple(r[0] for r in rows), np.array([r[1] for r in rows]), tuple(r[2] for r in rows),
                         np.array([r[3] for r in rows]), np.array([r[4] for r in rows]), time.perf_counter() - t0)
+
+
+def stamp_key(t: float) -> str:
+    """A keyframe timestamp as overlaps.csv writes it (6 decimals): the key that matches a row to
+    a keyframe (comparing the written strings, so rounding cannot split a stamp from itself)."""
+    return f"{float(t):.6f}"
 
 
 def write_overlaps(path: str | Path, graph: OverlapGraph, comment: str = "") -> None:
@@ -101,7 +108,7 @@ def write_overlaps(path: str | Path, graph: OverlapGraph, comment: str = "") -> 
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(OVERLAP_HEADER)
     for a, ta, b, tb, o in zip(graph.agent_a, graph.t_a, graph.agent_b, graph.t_b, graph.overlap):
-        w.writerow((a, f"{ta:.6f}", b, f"{tb:.6f}", f"{o:.4f}"))
+        w.writerow((a, stamp_key(ta), b, stamp_key(tb), f"{o:.4f}"))
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text(buf.getvalue())
@@ -119,6 +126,7 @@ def read_overlaps(path: str | Path) -> OverlapGraph:
         raise OverlapFileError(f"{p}: not a text file") from None
     header_seen = False
     A, TA, B, TB, O = [], [], [], [], []
+    seen: dict = {}
     for lineno, row in enumerate(csv.reader(io.StringIO(text)), start=1):
         if not row or (row[0].startswith("#") and not header_seen) or not "".join(row).strip():
             continue
@@ -138,6 +146,11 @@ def read_overlaps(path: str | Path) -> OverlapGraph:
             raise OverlapFileError(f"{p}:{lineno}: timestamps must be finite and overlap in [0, 1], got {row}")
         if not row[0] or not row[2] or row[0] == row[2]:
             raise OverlapFileError(f"{p}:{lineno}: a pair needs two different agent names, got {row[0]!r}, {row[2]!r}")
+        key = tuple(sorted(((row[0], stamp_key(ta)), (row[2], stamp_key(tb)))))
+        if key in seen:
+            raise OverlapFileError(f"{p}:{lineno}: the pair {row[0]} @ {row[1]}, {row[2]} @ {row[3]} is already on "
+                                   f"line {seen[key]}")
+        seen[key] = lineno
         A.append(row[0])
         TA.append(ta)
         B.append(row[2])

@@ -38,7 +38,7 @@ def test_agents_without_keyframes_and_min_overlap():
     depths = {"A": D, "B": D[:0], "C": D}
     K = {n: INTR for n in poses}
     t = {"A": np.array([0.0, 1.0]), "B": np.zeros(0), "C": np.array([5.0, 6.0])}
-    g = keyframe_overlaps(poses, depths, K, t, OverlapConfig(min_overlap=0.99))
+    g = keyframe_overlaps(poses, depths, K, t, OverlapConfig(min_overlap=0.99, threshold=0.99))
     assert set(zip(g.t_a.tolist(), g.t_b.tolist())) == {(0.0, 5.0), (1.0, 6.0)}
     assert len(keyframe_overlaps({"A": poses["A"]}, depths, K, t)) == 0
 
@@ -68,6 +68,7 @@ def test_round_trip(tmp_path):
     ("agent_a,t_a,agent_b,t_b,overlap\nA,1.0,B,2.0,1.5\n", r"overlap in \[0, 1\]"),
     ("agent_a,t_a,agent_b,t_b,overlap\nA,nan,B,2.0,0.5\n", "finite"),
     ("agent_a,t_a,agent_b,t_b,overlap\nA,1.0,A,2.0,0.5\n", "two different agent names"),
+    ("agent_a,t_a,agent_b,t_b,overlap\nA,1.0,B,2.0,0.5\nB,2.0000001,A,1.0,0.4\n", "already on line 2"),
 ])
 def test_malformed_files_name_the_line(tmp_path, text, match):
     p = tmp_path / "overlaps.csv"
@@ -86,7 +87,32 @@ def test_unreadable_files(tmp_path):
 
 
 @pytest.mark.parametrize("field, value", [("stride", 0), ("rel_tol", -0.1), ("threshold", float("nan")),
-                                          ("abs_tol_m", True)])
+                                          ("abs_tol_m", True), ("threshold", 1.5), ("min_overlap", 0.5),
+                                          ("facing", 1)])
 def test_config_rejects_bad_values(field, value):
     with pytest.raises(ValueError, match=f"overlap.{field}"):
         OverlapConfig(**{field: value})
+
+
+def test_config_takes_numpy_integers():
+    assert OverlapConfig(stride=np.int64(4)).stride == 4
+
+
+def test_the_two_faces_of_a_thin_wall_are_not_shared():
+    # A looks at a 10 cm thick wall from one side, B from the other, both 2 m away: with depth
+    # agreement of 30 cm the two faces look like one surface unless the normals are checked
+    z = 2.0
+    D = np.full((1, INTR.height, INTR.width), z, np.float32)
+    A = np.eye(4)[None]
+    B = np.eye(4)[None].copy()
+    B[0, :3, :3] = np.diag([-1.0, 1.0, -1.0])  # turned around ...
+    B[0, 2, 3] = 2 * z + 0.1                    # ... on the far side of the wall
+    args = ({"A": A, "B": B}, {"A": D, "B": D}, {"A": INTR, "B": INTR}, {"A": np.zeros(1), "B": np.ones(1)})
+    assert keyframe_overlaps(*args, OverlapConfig(facing=False)).overlap[0] > 0.9
+    assert len(keyframe_overlaps(*args, OverlapConfig(facing=True))) == 0
+    # the same wall from the same side, B 0.5 m to the right: the normal check keeps the overlap
+    B2 = np.eye(4)[None].copy()
+    B2[0, 0, 3] = 0.5
+    g = keyframe_overlaps({"A": A, "B": B2}, *args[1:], OverlapConfig(facing=True, stride=1))
+    h = keyframe_overlaps({"A": A, "B": B2}, *args[1:], OverlapConfig(facing=False, stride=1))
+    assert g.overlap[0] == pytest.approx(h.overlap[0], abs=0.05) and g.overlap[0] > 0.5
