@@ -63,6 +63,11 @@ def print_result(result) -> None:
         print(f"  {n}: ATE {'n/a' if ate is None or not math.isfinite(ate) else f'{100 * ate:.2f} cm'}, "
               f"PSNR {a.get('psnr_db', float('nan')):.2f} dB, {a.get('keyframes')} KFs, "
               f"up {a.get('bytes_up', 0) / 1000:.1f} KB, down {a.get('bytes_down', 0) / 1000:.1f} KB")
+    o = m.get("overlaps") or {}
+    at = o.get("at_threshold")
+    if at and at.get("true_positives"):
+        print(f"  cross-agent overlaps (overlaps.csv): {at['true_positives']} of {o['covisible']} covisible keyframe "
+              f"pairs found, precision {at['precision']:.3f}")
     print(f"run folder: {result.run_dir}")
     print(f"metrics:    {result.run_dir / 'metrics.json'}")
     if result.report is not None:

@@ -1,8 +1,10 @@
 """Score a run's cross-agent overlap graph (the server's overlaps.csv) against ground truth.
 
-The ground truth is the place-recognition benchmark's (docs/place_recognition.md): symmetric
-covisibility from the true keyframe poses and the rendered true depth, 5 % / 10 cm depth
-agreement, every 4th pixel; a pair of keyframes of two different agents is covisible at >= 0.3.
+The ground truth is the place-recognition benchmark's formula (docs/place_recognition.md):
+symmetric covisibility from the true keyframe poses and the rendered true depth, 5 % / 10 cm
+depth agreement, every 4th pixel (of the mission's camera; the benchmark renders 320x240); a
+pair of keyframes of two different agents is covisible at >= 0.3. Keyframes without true
+depth (a dataset without depth) are left out and named.
 Every cross-agent pair of the agents with ground truth counts, merged or not: a pair the server
 never predicted scores 0, so an agent left unmerged costs recall. For comparison the same pairs
 are also ranked by the cosine of the agents' keyframe encodings (appearance alone).
@@ -43,22 +45,30 @@ def _agent_keyframes(run_dir: Path, name: str, gt_at) -> dict | None:
 
     z = _load_npz(kp, ("index", "t"))
     g = _load_npz(gp, ("index", "depth"))
-    if not np.array_equal(z["index"], g["index"]):
-        raise ValueError(f"{gp}: its keyframe indices differ from {kp}'s")
-    t = np.asarray(z["t"], dtype=np.float64)
     depth = np.asarray(g["depth"], dtype=np.float32)
-    if depth.ndim != 3 or len(depth) != len(t):
-        raise ValueError(f"{gp}: depth has shape {depth.shape}, expected one [H, W] map per keyframe ({len(t)})")
+    if depth.ndim != 3 or len(depth) != len(g["index"]):
+        raise ValueError(f"{gp}: depth has shape {depth.shape}, expected one [H, W] map per index "
+                         f"({len(g['index'])})")
+    # the true depth may cover only some keyframes (a dataset without depth has none): score those
+    keep = np.isin(z["index"], g["index"])
+    pos = {int(k): i for i, k in enumerate(g["index"])}
+    t = np.asarray(z["t"], dtype=np.float64)[keep]
+    depth = depth[[pos[int(k)] for k in np.asarray(z["index"])[keep]]] if keep.any() else depth[:0]
+    dropped = int((~keep).sum())
     try:
         enc = np.asarray(_load_npz(kp, ("encodings",))["encodings"], dtype=np.float64)
     except ValueError:  # no encodings (an agent without encoder): no cosine baseline
         enc = None
-    if enc is not None and (enc.ndim != 2 or len(enc) != len(t)):
+    if enc is not None and (enc.ndim != 2 or len(enc) != len(keep)):
         enc = None
-    T = gt_at(run_dir, name, t)
-    if T is None or len(t) == 0:
+    if enc is not None:
+        enc = enc[keep]
+    if len(t) == 0:
         return None
-    return {"t": t, "T": T, "depth": depth, "enc": enc}
+    T = gt_at(run_dir, name, t)
+    if T is None:
+        return None
+    return {"t": t, "T": T, "depth": depth, "enc": enc, "dropped": dropped}
 
 
 def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, threshold: float = COVISIBLE) -> dict:
@@ -67,12 +77,18 @@ def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, thresho
     keyframe pair; ``cameras``: per agent the run.json camera mapping (its ``K``)."""
     from cgsim.mission.rescore import _gt_at
     from cgsim.models.covisibility import symmetric_covisibility_matrix
-    from server.overlap import read_overlaps
+    from server.overlap import read_overlaps, stamp_key
+
+    import json
 
     run_dir = Path(run_dir)
     path = run_dir / "overlaps.csv"
-    if not path.is_file():
-        return {"note": "no overlaps.csv (no merge, an older run, or overlap.enabled off)"}
+    sp = run_dir / "summary.json"
+    written = json.loads(sp.read_text()).get("overlaps") if sp.is_file() else None
+    if not path.is_file() or not isinstance(written, dict):
+        return {"note": "no overlaps.csv from this merge (no merge, an older run, or overlap.enabled off)"}
+    if "error" in written:
+        return {"error": f"the server could not compute the overlap graph: {written['error']}"}
     graph = read_overlaps(path)
     kf = {}
     for n in names:
@@ -82,7 +98,7 @@ def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, thresho
     if len(kf) < 2:
         return {"note": "fewer than two agents with keyframes and ground truth"}
     agents = list(kf)
-    index = {n: {round(float(t), 4): i for i, t in enumerate(kf[n]["t"])} for n in agents}
+    index = {n: {stamp_key(t): i for i, t in enumerate(kf[n]["t"])} for n in agents}
     blocks = {}
     for ia, a in enumerate(agents):
         for b in agents[ia + 1:]:
@@ -94,7 +110,7 @@ def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, thresho
     for a, ta, b, tb, o in zip(graph.agent_a, graph.t_a, graph.agent_b, graph.t_b, graph.overlap):
         if (a, b) not in blocks:
             a, ta, b, tb = b, tb, a, ta
-        i, j = index.get(a, {}).get(round(float(ta), 4)), index.get(b, {}).get(round(float(tb), 4))
+        i, j = index.get(a, {}).get(stamp_key(ta)), index.get(b, {}).get(stamp_key(tb))
         if (a, b) in blocks and i is not None and j is not None:
             blocks[(a, b)][1][i, j] = o
             found += 1
@@ -108,9 +124,13 @@ def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, thresho
                  "predicted_pairs": len(graph), "predicted_pairs_matched": int(found), "threshold": float(threshold),
                  "ground_truth": f"symmetric covisibility (mean of both directions) >= {COVISIBLE}, true poses "
                                  "and depth, 5 % / 10 cm depth agreement, stride 4"}
+    notes = []
     if found < len(graph):
-        out["note"] = (f"{len(graph) - found} rows of overlaps.csv name keyframes or agents this run's files do "
-                       "not have (ignored)")
+        notes.append(f"{len(graph) - found} rows of overlaps.csv name keyframes or agents this run's files do not "
+                     "have (ignored)")
+    notes += [f"{n}: {kf[n]['dropped']} keyframes without true depth left out" for n in agents if kf[n]["dropped"]]
+    if notes:
+        out["note"] = "; ".join(notes)
     sel = pred >= threshold
     tp = int(np.sum(sel & positive))
     fp = int(np.sum(sel & ~positive))

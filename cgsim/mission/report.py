@@ -260,20 +260,24 @@ def _keyframe_pairs(run_dir: Path, names: list[str], per_agent: int = 3):
 
 # ------------------------------------------------------------------------------ report
 def _overlap_lines(o: dict) -> list[str]:
-    """The overlap graph's scores (metrics["overlaps"]) as a short paragraph."""
+    """The overlap graph's scores (metrics["overlaps"]) beside the encodings' on the same pairs."""
     if "error" in o:
         return [f"Cross-agent overlaps: not scored ({o['error']}).", ""]
     if "at_threshold" not in o:
         return []
     at = o["at_threshold"]
-    text = (f"Cross-agent overlaps (`overlaps.csv`, from the merged map): {o['predicted_pairs']} keyframe pairs "
-            f"predicted, {at['true_positives']} of the {o['covisible']} truly covisible ones found at overlap >= "
-            f"{o['threshold']:g} (precision {fmt(at['precision'])}, recall {fmt(at['recall'])}); ranked, precision "
-            f"{fmt(o.get('precision_at_recall_0.6'))} at recall 0.6")
+    lines = [f"Cross-agent overlaps (`overlaps.csv`, predicted from the merged map; {o['predicted_pairs']} rows at "
+             f">= 0.05): {at['true_positives']} of the {o['covisible']} truly covisible keyframe pairs (of "
+             f"{o['pairs']}) found at predicted overlap >= {o['threshold']:g}, with {at['false_positives']} wrong "
+             "ones. Ranked over all pairs, beside the keyframe encodings' cosine (appearance alone):", ""]
+    rows = [["merged map", fmt(o.get("precision_at_recall_0.6")), fmt(o.get("recall_at_precision_0.95")),
+             fmt(o.get("average_precision"))]]
     c = o.get("cosine")
     if c:
-        text += f" (keyframe encodings alone: {fmt(c['precision_at_recall_0.6'])})"
-    return [text + ". Ground truth and definitions: docs/place_recognition.md.", ""]
+        rows.append(["encodings", fmt(c["precision_at_recall_0.6"]), fmt(c["recall_at_precision_0.95"]),
+                     fmt(c["average_precision"])])
+    return lines + [_md_table(["ranking", "precision at recall 0.6", "recall at precision 0.95", "AP"], rows), "",
+                    "Ground truth and definitions: docs/place_recognition.md, docs/missions.md.", ""]
 
 
 def write_report(run_dir: str | Path, metrics: dict | None = None, *, figures: bool = True) -> Path:

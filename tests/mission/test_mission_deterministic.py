@@ -94,7 +94,7 @@ def test_metrics_schema(tiny_runs):
                                 "average_precision"}
 
 
-def test_overlap_scoring_reads_what_the_server_wrote(tiny_runs, tmp_path):
+def test_overlap_scoring_of_a_truthful_overlaps_file(tiny_runs, tmp_path):
     # a copy whose overlaps.csv says the truth: every covisible pair, and nothing else, is found
     from cgsim.mission.overlap_score import _agent_keyframes, score_overlaps
     from cgsim.mission.rescore import _gt_at
@@ -114,6 +114,23 @@ def test_overlap_scoring_reads_what_the_server_wrote(tiny_runs, tmp_path):
     o = score_overlaps(d, ["agent_0", "agent_1"], cams)
     assert o["covisible"] == len(ii) == o["at_threshold"]["true_positives"]
     assert o["at_threshold"]["false_positives"] == 0 and o["precision_at_recall_0.6"] == 1.0
+    # true depth for only some of agent_1's keyframes: those are scored, the rest named
+    gt_npz = d / "gt" / "agent_1_keyframes.npz"
+    with np.load(gt_npz) as z:
+        idx, dep = z["index"], z["depth"]
+    np.savez(gt_npz, index=idx[1:], depth=dep[1:])
+    o2 = score_overlaps(d, ["agent_0", "agent_1"], cams)
+    assert o2["pairs"] == len(A["t"]) * (len(B["t"]) - 1) and "agent_1: 1 keyframes without true depth" in o2["note"]
+    # an overlaps.csv the summary does not vouch for (a stale one) is not scored
+    summary = json.loads((d / "summary.json").read_text())
+    del summary["overlaps"]
+    (d / "summary.json").write_text(json.dumps(summary))
+    assert "no overlaps.csv from this merge" in score_overlaps(d, ["agent_0", "agent_1"], cams)["note"]
+    summary["overlaps"] = {"error": "MemoryError: "}
+    (d / "summary.json").write_text(json.dumps(summary))
+    assert "could not compute" in score_overlaps(d, ["agent_0", "agent_1"], cams)["error"]
+    summary["overlaps"] = {"file": "overlaps.csv"}
+    (d / "summary.json").write_text(json.dumps(summary))
     (d / "overlaps.csv").write_text("not,an,overlaps,file\n")
     from cgsim.mission.rescore import score_run
     assert "expected the header" in score_run(d)["overlaps"]["error"]

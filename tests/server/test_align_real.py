@@ -110,3 +110,25 @@ def test_overlap_graph_of_real_renders_agrees_with_the_true_covisibility():
     p, r, _ = precision_recall(P.ravel(), positive.ravel())
     assert p[r >= 0.6].max() >= 0.9
     assert np.corrcoef(P.ravel(), G.ravel())[0, 1] > 0.95
+
+
+def test_saved_overlaps_name_the_submaps_keyframes(tmp_path):
+    # what a mission's scoring matches: every row of overlaps.csv names keyframe stamps of the
+    # two submaps exactly as stamp_key writes them
+    from server.overlap import read_overlaps, stamp_key
+
+    s0, s1 = real_submaps()
+    gm = GlobalMap()
+    gm.add(s0)
+    gm.add(s1)
+    summary = gm.save(tmp_path)
+    g = read_overlaps(tmp_path / "overlaps.csv")
+    assert summary["overlaps"]["pairs"] == len(g) > 0 and summary["overlaps"]["seconds"] > 0
+    keys = {n: {stamp_key(t) for t in s.timestamps} for n, s in (("agent_0", s0), ("agent_1", s1))}
+    for a, ta, b, tb in zip(g.agent_a, g.t_a, g.agent_b, g.t_b):
+        assert stamp_key(ta) in keys[a] and stamp_key(tb) in keys[b]
+    # switched off: no file, and none left from the save before
+    import dataclasses
+
+    gm.config = dataclasses.replace(gm.config, overlap=dataclasses.replace(gm.config.overlap, enabled=False))
+    assert "overlaps" not in gm.save(tmp_path) and not (tmp_path / "overlaps.csv").exists()
