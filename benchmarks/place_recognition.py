@@ -29,6 +29,11 @@ Keyframe timestamps are the keyframe index times ``--kf-dt`` within each agent.
 
 ``--verify`` adds the server's geometric verification as a second stage
 (``results["160x120"]["verification"]``, :func:`verification_scores`).
+
+``--map-run DIR`` adds ``map_overlap`` to the scorings: every pair scored by the overlap that
+the server's merged map predicts (benchmarks/place_recognition_map.py). DIR is a run folder of
+the benchmark's routes as a mission; when it has no mission.yaml yet the mission is run there
+first (three SLAM agents over the duration: ~8 min for 60 s on 2 cores).
 """
 
 from __future__ import annotations
@@ -223,7 +228,17 @@ def main(argv=None) -> int:
     ap.add_argument("--context-weight", type=float, default=CONTEXT_WEIGHT, help="'contextual' scoring weight")
     ap.add_argument("--verify", action="store_true",
                     help="also score every pair with the server's geometric verification (~3 min)")
+    ap.add_argument("--map-run", default=None, metavar="DIR",
+                    help="also score every pair by the overlap the merged map of this run predicts (the routes' "
+                         "mission is run into DIR first when DIR has no mission.yaml)")
     a = ap.parse_args(argv)
+    if a.map_run is not None:
+        import place_recognition_map as prm
+
+        if (Path(a.map_run) / "mission.yaml").is_file():
+            prm.check_run(Path(a.map_run), a.scene, a.profiles, a.duration, a.seed)
+        else:
+            prm.run_routes(Path(a.map_run), a.scene, a.profiles, a.duration, a.seed)
 
     import cv2
 
@@ -299,6 +314,13 @@ def main(argv=None) -> int:
                 kf_t[agent == g] = np.arange(int(np.sum(agent == g))) * a.kf_dt
             results[res_name]["scoring"] = {k: pair_metrics(M, pairs, cov, agent, C)
                                             for k, M in scorings(Zw, agent, kf_t, seq, a.context_weight).items()}
+            if a.map_run is not None:
+                from cgsim.types import CameraIntrinsics
+
+                K_small = CameraIntrinsics.from_fov(160, 120, 60.0).K  # the missions' camera
+                M, info = prm.map_overlap_matrix(Path(a.map_run), agent, a.kf_dt, K_small)
+                results[res_name]["scoring"]["map_overlap"] = pair_metrics(M, pairs, cov, agent, C)
+                results[res_name]["map_overlap_run"] = info
             results[res_name]["query"] = query_metrics(S.astype(np.float64), C, agent)
     if a.verify:
         results["160x120"]["verification"] = verification_scores(small, depth, pairs, cov, Zw_small, a.seed)
