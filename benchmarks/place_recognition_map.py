@@ -49,11 +49,14 @@ def check_run(run_dir: Path, scene: str, profiles: list[str], duration: float, s
     if not p.is_file():
         raise SystemExit(f"--map-run {run_dir}: no mission.yaml (not a cgsim run folder)")
     m = load_mission(p)
-    got = (m.scene, [a.profile for a in m.agents], float(m.duration_s), int(m.seed), float(m.fps))
-    want = (scene, list(profiles), float(duration), int(seed), 10.0)
+    got = (m.scene, [a.profile for a in m.agents], float(m.duration_s), int(m.seed), float(m.fps),
+           [a.name for a in m.agents], [(m.agent_camera(i).width, m.agent_camera(i).height, m.agent_camera(i).fovy_deg)
+                                        for i in range(len(m.agents))])
+    want = (scene, list(profiles), float(duration), int(seed), 10.0, [f"agent_{i}" for i in range(len(profiles))],
+            [(160, 120, 60.0)] * len(profiles))
     if got[:2] != want[:2] or got[3:] != want[3:] or got[2] < want[2]:
-        raise SystemExit(f"--map-run {run_dir}: its mission (scene, profiles, duration, seed, fps) = {got} is not "
-                         f"the benchmark's {want}")
+        raise SystemExit(f"--map-run {run_dir}: its mission (scene, profiles, duration, seed, fps, agent names, "
+                         f"cameras) = {got} is not the benchmark's {want}")
 
 
 def map_overlap_matrix(run_dir: Path, agent: np.ndarray, kf_dt: float, K: np.ndarray) -> tuple[np.ndarray, dict]:
@@ -98,7 +101,10 @@ def map_overlap_matrix(run_dir: Path, agent: np.ndarray, kf_dt: float, K: np.nda
             d[(o.opacity.numpy() < 0.7) | ~np.isfinite(d) | (d < 0.3)] = 0.0
             D[i] = d
             merged[i] = True
-    oc = OverlapConfig()
+    # the run's own overlap settings (its merge's summary), else the defaults
+    from agents.config import from_dict
+
+    oc = from_dict(OverlapConfig, (summary.get("align_config") or {}).get("overlap") or {})
     M = symmetric_covisibility_matrix(T, D, K, T, D, K, rel_tol=oc.rel_tol, abs_tol=oc.abs_tol_m, stride=oc.stride,
                                       facing=oc.facing)
     M[~merged] = 0.0

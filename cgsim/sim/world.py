@@ -181,7 +181,7 @@ class World:
             # (another frame, other units) used to be moved silently to somewhere in the scene.
             if a.start_xy is not None and not (xmin <= a.start_xy[0] <= xmax and ymin <= a.start_xy[1] <= ymax):
                 raise ValueError(f"agent {a.name}: start_xy {tuple(a.start_xy)} is outside scene {cfg.scene!r}, "
-                                 f"whose floor spans x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m")
+                                 f"whose map spans x {xmin:.2f}..{xmax:.2f}, y {ymin:.2f}..{ymax:.2f} m")
         trajs: list = [None] * len(cfg.agents)
         auto = [i for i, a in enumerate(cfg.agents) if a.trajectory_file is None and a.start_xy is None]
         if auto:
