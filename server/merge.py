@@ -398,6 +398,7 @@ class GlobalMap:
         self._feature_cache: dict = {}
         self._cand_cache: dict[tuple[str, str], list[CandidatePair]] = {}
         self._edge_cache: dict = {}
+        self._overlap_cache: dict = {}
 
     @property
     def aligner(self) -> ViewAligner:
@@ -690,9 +691,13 @@ class GlobalMap:
         subs = {n: self.submaps[n] for n in names}
         depths = {n: (np.stack([s.keyframe_depth(k) for k in range(len(s))]) if len(s)
                       else np.zeros((0,) + s.images.shape[1:3], np.float32)) for n, s in subs.items()}
+        if getattr(self, "_overlap_cache", None) is None:  # a GlobalMap pickled before the cache existed
+            self._overlap_cache = {}
+        cache = self._overlap_cache
         return keyframe_overlaps({n: self.keyframe_poses(n) for n in names}, depths,
                                  {n: s.intrinsics for n, s in subs.items()},
-                                 {n: s.timestamps for n, s in subs.items()}, self.config.overlap)
+                                 {n: s.timestamps for n, s in subs.items()}, self.config.overlap,
+                                 cache=cache, tokens={n: (id(s), s.timestamps.tobytes()) for n, s in subs.items()})
 
     def agent_index(self) -> dict[str, int]:
         """File index per agent: the number in names like 'agent_3', else the arrival order."""

@@ -67,12 +67,16 @@ def _empty(seconds: float = 0.0) -> OverlapGraph:
 
 
 def keyframe_overlaps(poses: dict[str, np.ndarray], depths: dict[str, np.ndarray], intrinsics: dict,
-                      stamps: dict[str, np.ndarray], config: OverlapConfig = OverlapConfig()) -> OverlapGraph:
+                      stamps: dict[str, np.ndarray], config: OverlapConfig = OverlapConfig(), *,
+                      cache: dict | None = None, tokens: dict | None = None) -> OverlapGraph:
     """Predicted overlap of every cross-agent keyframe pair.
 
     poses: per agent, T_ref_cam [K, 4, 4] in one common frame; depths: per agent [K, H, W] metric
     z-depth (0 = unknown); intrinsics: per agent a 3x3 K or a CameraIntrinsics; stamps: per agent
     [K] keyframe timestamps. Pairs below ``config.min_overlap`` are dropped.
+    cache / tokens: a dict kept between calls and, per agent, a hashable that changes whenever
+    its depth does (the submap): an agent pair whose poses, depth and config are unchanged
+    since the last call is not recomputed (a save after a submap that stayed pending).
     """
     t0 = time.perf_counter()
     names = list(poses)
@@ -81,9 +85,17 @@ def keyframe_overlaps(poses: dict[str, np.ndarray], depths: dict[str, np.ndarray
         for b in names[ia + 1:]:
             if len(poses[a]) == 0 or len(poses[b]) == 0:
                 continue
-            S = symmetric_covisibility_matrix(poses[a], depths[a], intrinsics[a], poses[b], depths[b], intrinsics[b],
-                                              rel_tol=config.rel_tol, abs_tol=config.abs_tol_m, stride=config.stride,
-                                              facing=config.facing)
+            key = None
+            if cache is not None and tokens is not None:
+                key = (a, b, tokens[a], tokens[b], config, np.asarray(poses[a]).tobytes(), np.asarray(poses[b]).tobytes())
+            if key is not None and cache.get((a, b), (None,))[0] == key:
+                S = cache[(a, b)][1]
+            else:
+                S = symmetric_covisibility_matrix(poses[a], depths[a], intrinsics[a], poses[b], depths[b],
+                                                  intrinsics[b], rel_tol=config.rel_tol, abs_tol=config.abs_tol_m,
+                                                  stride=config.stride, facing=config.facing)
+                if key is not None:
+                    cache[(a, b)] = (key, S)
             ii, jj = np.nonzero(S >= config.min_overlap)
             rows += [(a, float(stamps[a][i]), b, float(stamps[b][j]), float(S[i, j])) for i, j in zip(ii, jj)]
     if not rows:

@@ -116,3 +116,19 @@ def test_the_two_faces_of_a_thin_wall_are_not_shared():
     g = keyframe_overlaps({"A": A, "B": B2}, *args[1:], OverlapConfig(facing=True, stride=1))
     h = keyframe_overlaps({"A": A, "B": B2}, *args[1:], OverlapConfig(facing=False, stride=1))
     assert g.overlap[0] == pytest.approx(h.overlap[0], abs=0.05) and g.overlap[0] > 0.5
+
+
+def test_unchanged_agent_pairs_come_from_the_cache():
+    D = np.full((2, INTR.height, INTR.width), 2.0, np.float32)
+    poses = {"A": _poses([0.0, 0.2]), "B": _poses([0.1, 0.3])}
+    args = (poses, {"A": D, "B": D}, {"A": INTR, "B": INTR}, {"A": np.zeros(2), "B": np.ones(2)})
+    cache, tokens = {}, {"A": 1, "B": 2}
+    g1 = keyframe_overlaps(*args, cache=cache, tokens=tokens)
+    (key, S) = cache[("A", "B")]
+    S[:] = 0.5  # what a cached block says is what comes back
+    assert np.all(keyframe_overlaps(*args, cache=cache, tokens=tokens).overlap == 0.5)
+    moved = {"A": _poses([0.0, 0.25]), "B": poses["B"]}  # a pose changed: recomputed
+    g2 = keyframe_overlaps(moved, *args[1:], cache=cache, tokens=tokens)
+    assert not np.all(g2.overlap == 0.5) and len(g2) == len(g1)
+    g3 = keyframe_overlaps(*args, cache=cache, tokens={"A": 1, "B": 3})  # another submap: recomputed
+    np.testing.assert_allclose(np.sort(g3.overlap), np.sort(g1.overlap))
