@@ -9,6 +9,8 @@ with its own SE(3) fit to ground truth, the merged map with the global fit:
     world/agents/<agent>/map        Points3D      the agent's Gaussians (centres, colours)
     world/merge/global_map          Points3D      the merged global map (at the end)
     world/merge/<agent>             LineStrips3D  merged keyframe trajectories
+    world/merge/overlaps            LineStrips3D  the strongest cross-agent overlaps (overlaps.csv):
+                                                  a segment between the two keyframes' cameras
     log                             TextLog       pair alignment outcomes
 
 Open with ``rerun recording.rrd``; check with ``rerun rrd verify recording.rrd``.
@@ -51,6 +53,32 @@ def _points(path: Path, T: np.ndarray | None, max_points: int = 200_000):
     return pts, (col * 255).astype(np.uint8)
 
 
+def _overlap_segments(run_dir: Path, summary: dict, positions: dict, max_segments: int = 2000):
+    """Camera-to-camera segments of the strongest overlapping pairs of overlaps.csv (at most
+    ``max_segments``, coloured from yellow at the cut to red at full overlap), or None."""
+    from server.overlap import OverlapFileError, read_overlaps, stamp_key
+
+    info = summary.get("overlaps")
+    path = run_dir / "overlaps.csv"
+    if not isinstance(info, dict) or "error" in info or not path.is_file():
+        return None
+    try:
+        g = read_overlaps(path)
+    except OverlapFileError:
+        return None  # the scoring names the damage; the recording just leaves the graph out
+    thr = float(info.get("threshold", 0.3))
+    strips, colors = [], []
+    for a, ta, b, tb, o in zip(g.agent_a, g.t_a, g.agent_b, g.t_b, g.overlap):
+        if o < thr or len(strips) >= max_segments:
+            break  # rows are largest first
+        pa, pb = positions.get(a, {}).get(stamp_key(ta)), positions.get(b, {}).get(stamp_key(tb))
+        if pa is not None and pb is not None:
+            strips.append(np.stack([pa, pb]))
+            k = (o - thr) / max(1.0 - thr, 1e-9)
+            colors.append((255, int(220 * (1 - k)), 40))
+    return (strips, colors) if strips else None
+
+
 def write_recording(run_dir: str | Path, path: str | Path | None = None, metrics: dict | None = None) -> Path:
     """Write the recording of ``run_dir`` (default ``run_dir/recording.rrd``); returns its path.
 
@@ -59,6 +87,7 @@ def write_recording(run_dir: str | Path, path: str | Path | None = None, metrics
 
     from cgsim.datasets import read_tum_trajectory
     from cgsim.eval import align_trajectory, apply_alignment
+    from server.overlap import stamp_key
 
     run_dir = Path(run_dir)
     path = Path(path or run_dir / "recording.rrd")
@@ -119,14 +148,19 @@ def write_recording(run_dir: str | Path, path: str | Path | None = None, metrics
             rec.log("world/merge/global_map", rr.Points3D(pts, colors=col, radii=0.01))
         summary = json.loads(summary_p.read_text())
         names = list(facts.get("agents", {}))
+        merged_t: dict = {}
         for n, rel in summary.get("agent_files", {}).items():
             f = run_dir / rel
             if f.is_file() and f.stat().st_size:
-                _, Tm = read_tum_trajectory(f)
+                tm, Tm = read_tum_trajectory(f)
                 if S is not None:
                     Tm = apply_alignment(Tm, S)
                 c = AGENT_COLORS[names.index(n) % len(AGENT_COLORS)] if n in names else (255, 255, 255)
                 rec.log(f"world/merge/{n}", rr.LineStrips3D([Tm[:, :3, 3]], colors=[c]))
+                merged_t[n] = {stamp_key(x): p for x, p in zip(tm, Tm[:, :3, 3])}
+        seg = _overlap_segments(run_dir, summary, merged_t)
+        if seg is not None:
+            rec.log("world/merge/overlaps", rr.LineStrips3D(seg[0], colors=seg[1], radii=0.003))
     for p in metrics.get("pairs", []):
         rec.log("log", rr.TextLog(f"pair {p['a']} <- {p['b']}: merged={p['merged']} "
                                   f"trans_err={p.get('trans_err_m')} m rot_err={p.get('rot_err_deg')} deg "
