@@ -27,6 +27,17 @@ __all__ = ["run_slam", "evaluate_trajectory", "write_trajectories", "accuracy_me
            "write_slam_outputs"]
 
 
+
+def _relative(dataset_dir, out) -> str | None:
+    """The dataset folder relative to the output folder (None on another drive)."""
+    import os
+
+    try:
+        return os.path.relpath(Path(dataset_dir).absolute(), Path(out).absolute())
+    except ValueError:
+        return None
+
+
 def _peak_rss_mib() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return float(r) / (1024.0 if sys.platform != "darwin" else 1024.0 * 1024.0)
@@ -148,7 +159,7 @@ def write_slam_outputs(out_dir: str | Path, agent: SlamAgent, seq, dataset_dir: 
                     "depth_model": agent.cfg.depth.model,
                     "depth_model_uses_ground_truth": bool(getattr(depth_model, "uses_ground_truth", False)),
                     "motion_prior": agent.motion_prior_kind, "dataset": str(Path(dataset_dir).absolute()),
-                    "dataset_notes": list(seq.notes)})
+                    "dataset_relative": _relative(dataset_dir, out), "dataset_notes": list(seq.notes)})
     (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))
     return metrics
 
@@ -369,6 +380,7 @@ def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | 
         if cfg.mapping.threaded else None,
         "mapping_steps": agent.mapper.stats.steps,
         "dataset": str(Path(dataset_dir).absolute()),  # absolute: `cgsim eval OUT` from any folder
+        "dataset_relative": _relative(dataset_dir, out),  # and relative to OUT: a moved project folder
         "dataset_notes": notes,
     })
     (out / "metrics.json").write_text(jsonio.dumps(metrics, indent=2))

@@ -155,6 +155,9 @@ def score_slam_output(folder: str | Path, dataset: str | Path | None = None, **k
         dataset = m.get("dataset")
         if not isinstance(dataset, str):
             raise DatasetFormatError(p, None, "names no dataset: give it with --dataset DIR")
+        rel = m.get("dataset_relative")
+        if not Path(dataset).is_dir() and isinstance(rel, str) and (d / rel).is_dir():
+            dataset = str(d / rel)  # the output and the dataset moved together
         if not Path(dataset).is_dir():
             raise DatasetFormatError(p, None, f"names the dataset {dataset}, which is not a folder here: "
                                      "give it with --dataset DIR")

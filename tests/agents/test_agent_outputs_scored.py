@@ -68,6 +68,7 @@ def test_eval_of_a_slam_folder_whose_dataset_moved(slam_out, dataset, tmp_path, 
     shutil.copytree(slam_out, d)
     m = json.loads((d / "metrics.json").read_text())
     m["dataset"] = str(tmp_path / "moved")
+    m["dataset_relative"] = "../moved"  # gone from both places
     (d / "metrics.json").write_text(json.dumps(m))
     assert main(["eval", str(d)]) == 2
     err = capsys.readouterr().err

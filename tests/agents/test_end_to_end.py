@@ -513,3 +513,21 @@ def test_a_run_on_a_relative_dataset_path_is_scored_from_any_folder(dataset, tmp
     monkeypatch.chdir(tmp_path)
     scores = score_slam_output(tmp_path / "run")
     assert scores["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"], abs=1e-6)
+
+
+def test_a_project_folder_moved_with_its_runs_is_still_scored(dataset, tmp_path):
+    """metrics.json names the dataset absolutely and relative to the output: when both move
+    together, the relative one finds it."""
+    import shutil
+
+    from cgsim.eval import score_slam_output
+
+    proj = tmp_path / "proj"
+    shutil.copytree(dataset, proj / "data" / dataset.name)
+    cfg = SlamConfig().replace(mapping={"iterations_per_keyframe": 2})
+    m = run_slam(proj / "data" / dataset.name, proj / "runs" / "a", cfg, progress=False, max_frames=4, record=False)
+    assert m["dataset_relative"] == f"../../data/{dataset.name}"
+    moved = tmp_path / "elsewhere"
+    shutil.move(proj, moved)
+    scores = score_slam_output(moved / "runs" / "a")
+    assert scores["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"], abs=1e-6)
