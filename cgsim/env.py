@@ -135,13 +135,14 @@ class CgsimParallelEnv(ParallelEnv):
         for name in self.driven:
             if name not in self.agents:
                 continue
-            if name in actions:
+            if actions.get(name) is not None:
                 cmd = np.asarray(actions[name], dtype=np.float64).reshape(-1)
                 if cmd.shape != (3,) or not np.all(np.isfinite(cmd)):
                     raise ValueError(f"action for {name}: expected 3 finite numbers [v_forward, v_left, yaw_rate], got {cmd}")
             else:
-                # Without a command the driven trajectory ends at frame k and frame k + 1 has
-                # no motion (nor IMU) behind it; hold the last command instead.
+                # Without a command (left out, or None: "no action" as for scripted agents) the
+                # driven trajectory ends at frame k and frame k + 1 has no motion (nor IMU)
+                # behind it; hold the last command instead.
                 cmd = self._last_cmd.get(name, np.zeros(3))
             cmds[name] = cmd
         for name, cmd in cmds.items():

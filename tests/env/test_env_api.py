@@ -86,20 +86,21 @@ def test_driven_agent_left_out_of_actions_holds_its_last_command():
     IMU synthesis (its trajectory ended at the previous frame)."""
     v = np.array([0.5, 0.0, 0.2], np.float32)
     poses = {}
-    for plan in ("explicit", "held"):
+    for plan in ("explicit", "held", "none"):
         env = small_env(agents=["desk-sweep"], driven=("agent_0",), duration_s=1.0, noise=False, shake=False)
         _, infos = env.reset(seed=0)
         T0 = infos["agent_0"]["T_world_cam"]
         _, _, _, _, infos = env.step({})  # no command yet: stands still
         np.testing.assert_allclose(infos["agent_0"]["T_world_cam"], T0, atol=1e-12)
         env.step({"agent_0": v})
-        obs, _, _, _, infos = env.step({"agent_0": v} if plan == "explicit" else {})
+        obs, _, _, _, infos = env.step({"explicit": {"agent_0": v}, "held": {}, "none": {"agent_0": None}}[plan])
         assert obs["agent_0"]["imu_count"] == 20
         poses[plan] = infos["agent_0"]["T_world_cam"]
         # What the frame showed is what the world's ground truth says afterwards.
         np.testing.assert_allclose(env.world.pose(0, 0.3), poses[plan], atol=1e-12)
         env.close()
     np.testing.assert_allclose(poses["held"], poses["explicit"], atol=1e-12)
+    np.testing.assert_allclose(poses["none"], poses["explicit"], atol=1e-12)  # None: no action, as when left out
 
 
 def test_bad_actions_and_agent_names_are_errors():
