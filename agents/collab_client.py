@@ -46,6 +46,8 @@ from cgsim.comms import (
     MIN_AGENT_ID,
     SERVER_ID,
     Bye,
+    DepthReply,
+    DepthRequest,
     Heartbeat,
     Init,
     KeyframeEncoding,
@@ -210,6 +212,8 @@ class CollabClient:
         self._init_at: float | None = None
         self._no_reply_told = False
         self.refused: str | None = None  # the reason of the server's Bye, once it ended the session
+        self.depth_replies: dict[int, DepthReply] = {}  # keyframe id -> the server's depth (depth on the server)
+        self.depth_requests_sent = 0
         self.state.check(*_counters(endpoint))
 
     # -- sending ---------------------------------------------------------------------------------
@@ -233,6 +237,23 @@ class CollabClient:
             self._outbox.popleft()
             self.dropped_queued += 1
         self._outbox.append(msg)
+
+    def request_depth(self, keyframe_id: int, rgb: np.ndarray, jpeg_quality: int = 95) -> None:
+        """Queue a keyframe image for the server's depth model (reliable); the reply arrives
+        through :meth:`step` and is taken with :meth:`take_depth`. JPEG keeps the uplink small
+        (a 160x120 frame is ~6 KB instead of ~35 KB as PNG)."""
+        import cv2
+
+        ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(np.asarray(rgb)[:, :, ::-1]),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
+        if not ok:
+            raise ValueError(f"request_depth: keyframe {keyframe_id}: the image does not encode as JPEG")
+        self._queue(DepthRequest(int(keyframe_id), buf.tobytes()))
+        self.depth_requests_sent += 1
+
+    def take_depth(self, keyframe_id: int) -> DepthReply | None:
+        """The server's depth for ``keyframe_id`` once it arrived (removed from the client), else None."""
+        return self.depth_replies.pop(int(keyframe_id), None)
 
     def send_encoding(self, keyframe_id: int, timestamp: float, descriptor: np.ndarray,
                       quantization: str = "int8") -> None:
@@ -324,6 +345,8 @@ class CollabClient:
                 self.registered = self.registered or self._init_mid is not None
             elif isinstance(m, Bye) and r.src == self.server_id:
                 self.refused = m.reason or "the server ended the session"
+            elif isinstance(m, DepthReply) and r.src == self.server_id and len(self.depth_replies) < 10000:
+                self.depth_replies[int(m.keyframe_id)] = m
         if self.refused is not None:
             log.info("agent %d: the server ended the session: %s", self.agent_id, self.refused)
             for mid in list(self.uploads.values()):

@@ -139,6 +139,8 @@ class ServerStats:
     merge_errors: int = 0
     pose_updates: int = 0
     alignment_triggers: int = 0
+    depth_requests: int = 0
+    depth_replies: int = 0
     flushes: int = 0
     handle_seconds: float = 0.0
 
@@ -149,7 +151,8 @@ class ServerStats:
                 "submaps_received": self.submaps_received, "submaps_duplicate": self.submaps_duplicate,
                 "submaps_rejected": self.submaps_rejected, "submaps_merged": self.submaps_merged,
                 "merge_errors": self.merge_errors, "pose_updates": self.pose_updates,
-                "alignment_triggers": self.alignment_triggers, "flushes": self.flushes}
+                "alignment_triggers": self.alignment_triggers, "depth_requests": self.depth_requests,
+                "depth_replies": self.depth_replies, "flushes": self.flushes}
 
 
 def make_endpoint(channel, key: bytes, clock, *, state_dir: str | Path | None = None,
@@ -342,7 +345,7 @@ class CollabServer:
     """
 
     def __init__(self, config: ServerConfig, endpoint: ReliableEndpoint, merge_stage: Callable | None = None,
-                 state_dir: str | Path | None = None) -> None:
+                 state_dir: str | Path | None = None, depth_service=None) -> None:
         if endpoint.node_id != SERVER_ID:
             raise ValueError(f"endpoint: the server must be node {SERVER_ID}, got {endpoint.node_id}")
         self.config = config
@@ -354,6 +357,8 @@ class CollabServer:
         else:
             endpoint.channel.guard = self.guard
         self.registry = AgentRegistry(config.liveness_timeout_s)
+        self.depth_service = depth_service
+        """server.depth_service.DepthService answering DepthRequests, or None (they are counted)."""
         self.cache = EncodingCache()
         self.stats = ServerStats()
         self.poses: dict[tuple[int, int], tuple[int, float, tuple]] = {}
@@ -657,10 +662,23 @@ class CollabServer:
             self._dirty = True
         elif isinstance(m, Heartbeat):
             pass  # liveness comes from the endpoint's last_heard
+        elif isinstance(m, DepthRequest) and self.depth_service is not None:
+            self._on_depth_request(r.src, m, rec)
         elif isinstance(m, (DepthRequest, DepthReply)):
             self.guard.count("unsupported_message", detail=f"{type(m).__name__} from node {r.src}")
         else:
             self.guard.count("unexpected_message", detail=f"{type(m).__name__} from node {r.src}")
+
+    def _on_depth_request(self, src: int, m: DepthRequest, rec) -> None:
+        """Depth on the server: the agent's image through the server's model, the depth back."""
+        self.stats.depth_requests += 1
+        try:
+            reply = self.depth_service.reply(src, rec.intrinsics, m)
+        except Exception as exc:  # noqa: BLE001 - a bad image or a failing model must not stop the server
+            self.guard.count("depth_request_failed", detail=f"node {src}: {type(exc).__name__}: {exc}")
+            return
+        self.endpoint.send(reply, src)
+        self.stats.depth_replies += 1
 
     def _on_submap(self, src: int, m: Submap) -> None:
         sid = int(m.submap_id)

@@ -1,0 +1,66 @@
+"""Depth on the server, as the paper runs it (ours; docs/server.md "Depth on the server").
+
+An agent sends a keyframe image (``DepthRequest``: JPEG or PNG), the server runs its depth
+model with the agent's intrinsics from its Init and sends the metric depth back
+(``DepthReply``, uint16 millimetres by default: half the bytes of float32, 1 mm steps up to
+65 m). The agent does not need the model's weights or its compute.
+
+The simulated depth model is ground truth plus an error model, so on a server it needs the
+true depth of the image it is asked about: ``ground_truth(agent_id, keyframe_id)`` gives it (a
+simulator hook: the deterministic mission passes the frame's rendered depth). Real models
+(depth-pro, depth-anything-v2) need only the image.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from cgsim.comms.messages import DEPTH_UINT16_MM, DepthReply, DepthRequest
+
+__all__ = ["DepthService", "DepthServiceError"]
+
+_MAX_MM = 65.535
+
+
+class DepthServiceError(ValueError):
+    """A request the service cannot answer (the message says why); the server counts it."""
+
+
+class DepthService:
+    """model: a cgsim.models.depth.DepthEstimator. ground_truth: (agent_id, keyframe_id) ->
+    depth [H, W] or None, required when the model uses ground truth."""
+
+    def __init__(self, model, ground_truth: Callable[[int, int], np.ndarray | None] | None = None,
+                 depth_format: str = DEPTH_UINT16_MM) -> None:
+        if getattr(model, "uses_ground_truth", False) and ground_truth is None:
+            raise ValueError(f"depth model {getattr(model, 'name', model)!r} needs the true depth of each image "
+                             "(a simulator's): give DepthService a ground_truth lookup, or serve a real model")
+        self.model, self.ground_truth, self.depth_format = model, ground_truth, depth_format
+        self.replies = 0
+
+    def reply(self, agent_id: int, intrinsics, request: DepthRequest) -> DepthReply:
+        import cv2
+
+        buf = np.frombuffer(request.image, dtype=np.uint8)
+        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise DepthServiceError(f"agent {agent_id} keyframe {request.keyframe_id}: the "
+                                    f"{request.image_format} image does not decode")
+        if bgr.shape[:2] != (intrinsics.height, intrinsics.width):
+            raise DepthServiceError(f"agent {agent_id} keyframe {request.keyframe_id}: image is "
+                                    f"{bgr.shape[1]}x{bgr.shape[0]}, its Init said {intrinsics.width}x{intrinsics.height}")
+        rgb = np.ascontiguousarray(bgr[:, :, ::-1])
+        gt = None
+        if getattr(self.model, "uses_ground_truth", False):
+            gt = self.ground_truth(agent_id, request.keyframe_id)
+            if gt is None:
+                raise DepthServiceError(f"agent {agent_id} keyframe {request.keyframe_id}: no true depth for it "
+                                        f"(the {getattr(self.model, 'name', 'simulated')} model needs one)")
+        est = self.model.estimate(rgb, intrinsics.K, gt_depth=gt)
+        d = np.asarray(est.depth, dtype=np.float32)
+        d = np.where(np.isfinite(d) & (d > 0), np.minimum(d, _MAX_MM), 0.0).astype(np.float32)
+        conf = None if est.confidence is None else np.clip(np.nan_to_num(est.confidence), 0.0, 1.0)
+        self.replies += 1
+        return DepthReply(int(request.keyframe_id), d, conf, self.depth_format)
