@@ -261,6 +261,9 @@ class AgentLoop:
         handed only to a depth model that uses ground truth, and kept for scoring."""
         from agents.collab_client import apply_advice
 
+        if hasattr(self.depth_model, "frame_index"):  # depth on the server: the request's keyframe id
+            self.depth_model.frame_index = int(frame.index)
+
         t0 = time.perf_counter()
         imu = getattr(frame, "imu", None)
         if imu is not None and len(imu):
@@ -481,15 +484,35 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
         import shutil
 
         shutil.rmtree(state)  # a rerun into the same folder starts a fresh server
+    depth_service = None
+    frame_gt_depth: dict[int, tuple[int, np.ndarray]] = {}  # agent id -> (frame index, true depth) being processed
+    if spec.models.depth_on_server:
+        from server.depth_service import DepthService
+
+        def true_depth(agent_id: int, keyframe_id: int):
+            # the simulator hook of the server's simulated model: the frame the agent is on
+            v = frame_gt_depth.get(agent_id)
+            return v[1] if v is not None and v[0] == keyframe_id else None
+
+        # the server's own instance; requests are served in the order the agents make them,
+        # which is the order the local model would see them in
+        depth_service = DepthService(depth_model_from_config(cfg.depth), true_depth)
     srv = CollabServer(scfg, make_endpoint(net.endpoint(SERVER_ID), key, clock, state_dir=state, config=scfg),
-                       merge_stage=merge, state_dir=state)
+                       merge_stage=merge, state_dir=state, depth_service=depth_service)
     loops: list[AgentLoop] = []
     for i, a in enumerate(spec.agents):
         aid = i  # node ids 0..31 (docs/protocol.md): agent_0 is node 0
         net.set_link(aid, SERVER_ID, spec.network.link_config(a.name, "up"))
         net.set_link(SERVER_ID, aid, spec.network.link_config(a.name, "down"))
         client = CollabClient(aid, make_agent_endpoint(aid, net.endpoint(aid), key, clock))
-        loops.append(AgentLoop(a.name, aid, cfg, world.intrinsics(i), world.T_cam_imu_of(i), depth_model, encoder,
+        agent_depth = depth_model
+        if spec.models.depth_on_server:
+            from agents.server_depth import ServerDepth
+
+            # waiting for the reply moves the simulated network (and its clock) on, one step at a time
+            agent_depth = ServerDepth(client, lambda: step_network(clock.now + spec.collab.net_dt_s),
+                                      fallback=depth_model, timeout_s=spec.collab.depth_timeout_s)
+        loops.append(AgentLoop(a.name, aid, cfg, world.intrinsics(i), world.T_cam_imu_of(i), agent_depth, encoder,
                                client, dynamic=enc_info["dynamic_keyframing"],
                                match_threshold=spec.collab.match_threshold,
                                encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval))
@@ -555,6 +578,8 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
                     if bars:
                         bars[i].update(1)
                     continue
+                if depth_service is not None:
+                    frame_gt_depth[lp.agent_id] = (frame.index, np.asarray(gt.depth, dtype=np.float32))
                 lp.process(frame, gt)
                 if bars:
                     bars[i].update(1)
@@ -629,7 +654,8 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
                    "encoder_fallback_reason": enc_info["fallback_reason"],
                    "dynamic_keyframing": enc_info["dynamic_keyframing"],
                    "view_alignment": spec.models.view_alignment, "motion_prior": cfg.motion_prior.kind,
-                   "tracking": cfg.tracking.method, "rasterizer": cfg.render_backend},
+                   "tracking": cfg.tracking.method, "rasterizer": cfg.render_backend,
+                   "depth_on_server": bool(spec.models.depth_on_server)},
         "agents": {}, "server": _server_facts(srv),
     }
     for lp in loops:
@@ -645,6 +671,7 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
             "dynamic_matches": s.dynamic_matches, "forced_keyframes": s.forced_keyframes,
             "submap_bytes": s.submap_bytes, "uploaded": s.uploaded, "upload_sim_seconds": s.upload_sim_seconds,
             "upload_retries": s.upload_retries, "depth_calls": lp.agent.depth_calls,
+            **(lp.depth_model.stats() if hasattr(lp.depth_model, "stats") else {}),
             "bytes_up_exploration": int(explore_up[lp.name][0]),
             "bytes_up_exploration_per_s": explore_up[lp.name][0] / sim_duration,
             "bytes_up_exploration_by_type": explore_up[lp.name][1],
@@ -716,7 +743,8 @@ def _server_facts(srv) -> dict:
     return {"encodings_cached": c["encodings_cached"], "encodings_sent": c["encodings_sent"],
             "encodings_delivered": c["encodings_delivered"], "fanout_bytes": c["fanout_bytes"],
             "submaps_received": c["submaps_received"], "submaps_merged": c["submaps_merged"],
-            "merge_errors": c["merge_errors"], "pose_updates": c["pose_updates"], "agents": c["agents"]}
+            "merge_errors": c["merge_errors"], "pose_updates": c["pose_updates"], "agents": c["agents"],
+            "depth_requests": c.get("depth_requests", 0), "depth_replies": c.get("depth_replies", 0)}
 
 
 def _link_dict(lc) -> dict:

@@ -174,12 +174,17 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
                     merge_timeout_s: float = 600.0) -> "RunResult":
     """Run ``spec`` as processes over UDP on 127.0.0.1 (module docstring); score the run folder."""
     from cgsim.mission.deterministic import RunResult, finish_run, peak_rss_mib
+    from cgsim.mission.spec import MissionError
 
+    if spec.models.depth_on_server:
+        # the processes' server has no simulator hook for the simulated model's true depth yet
+        raise MissionError("models.depth_on_server", "depth on the server runs in deterministic missions only "
+                                                     "(cgsim run without --distributed)")
     t_wall = time.perf_counter()
     run_dir = spec.run_dir(out_dir, distributed=True).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
     save_mission(spec, run_dir / "mission.yaml")
-    for stale in ("summary.json", "pairs.json", "global_map.ply"):
+    for stale in ("summary.json", "pairs.json", "global_map.ply", "overlaps.csv"):
         (run_dir / stale).unlink(missing_ok=True)
     timings: dict = {}
     t = time.perf_counter()

@@ -429,7 +429,8 @@ def score_run(run_dir: str | Path) -> dict:
                   "encodings_sent", "remote_encodings", "dynamic_matches", "forced_keyframes", "submap_bytes",
                   "uploaded", "upload_sim_seconds", "upload_retries", "depth_calls", "bytes_up_exploration",
                   "bytes_up_exploration_per_s", "bytes_up_exploration_by_type", "pose_updates_sent",
-                  "pose_updates_received"):
+                  "pose_updates_received", "depth_on_server", "depth_replies", "depth_timeouts",
+                  "depth_wait_median_s", "depth_wait_max_s"):
             if k in af:
                 m[k] = af[k]
         metrics["agents"][n] = m

@@ -131,6 +131,11 @@ class ModelsSpec:
     view_alignment_options: dict = field(default_factory=dict)
     motion_prior: str = "imu"
     """imu (IMU pre-integration) | constant_velocity."""
+    depth_on_server: bool = False
+    """Run the depth model on the server, as the paper does: each keyframe image goes up as a
+    DepthRequest and the depth comes back as a DepthReply over the agent's simulated link
+    (agents/server_depth.py, server/depth_service.py); the wait is simulated time. Deterministic
+    missions only."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,6 +158,9 @@ class CollabSpec:
     dense_interval: tuple[int, int] = (1, 2)
     """Keyframe (min, max) interval in frames while dynamic keyframing densifies (the SLAM's
     own is ``keyframe.min_interval`` / ``max_interval``, 2 / 5)."""
+    depth_timeout_s: float = 1.0
+    """With ``models.depth_on_server``: simulation seconds an agent waits for the server's depth
+    before its own model answers (counted in run.json ``depth_timeouts``)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -459,8 +467,9 @@ def _models(d) -> ModelsSpec:
     mp = _str(d.get("motion_prior", m.motion_prior), "models.motion_prior").replace("-", "_")
     if mp not in ("imu", "constant_velocity"):
         raise MissionError("models.motion_prior", f"unknown motion prior {mp!r}; known: imu, constant_velocity")
+    dos = _bool(d.get("depth_on_server", m.depth_on_server), "models.depth_on_server")
     return ModelsSpec(depth, dict(_mapping(d.get("depth_options"), "models.depth_options")), enc,
-                      enc_opts, va, va_opts, mp)
+                      enc_opts, va, va_opts, mp, dos)
 
 
 def _collab(d) -> CollabSpec:
@@ -482,7 +491,8 @@ def _collab(d) -> CollabSpec:
     return CollabSpec(_bool(d.get("dynamic_keyframing", c.dynamic_keyframing), "collab.dynamic_keyframing"), thr,
                       _int(d.get("encode_every", c.encode_every), "collab.encode_every", 1),
                       _num(d.get("upload_deadline_s", c.upload_deadline_s), "collab.upload_deadline_s", positive=True),
-                      dt, _bool(d.get("merge", c.merge), "collab.merge"), di)
+                      dt, _bool(d.get("merge", c.merge), "collab.merge"), di,
+                      _num(d.get("depth_timeout_s", c.depth_timeout_s), "collab.depth_timeout_s", positive=True))
 
 
 def parse_mission(d: dict, source: str | Path | None = None) -> MissionSpec:

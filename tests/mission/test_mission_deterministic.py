@@ -295,3 +295,24 @@ def test_run_folder_keeps_live_encodings_for_remerge(tiny_runs, monkeypatch):
     monkeypatch.setattr(remerge, "_encoder", lambda facts: _Broken())
     subs = {s.agent: s for s in remerge.load_run_submaps(d, with_gt=False)}
     np.testing.assert_allclose(subs["agent_0"].encodings, kz["encodings"], atol=1e-6)
+
+
+def test_depth_on_the_server_through_the_mission_links(tiny_runs, tmp_path):
+    """models.depth_on_server: every keyframe's depth comes from the server over the agent's
+    simulated link (image up, depth down); the SLAM still tracks."""
+    from cgsim.mission.spec import mission_to_dict
+
+    d = mission_to_dict(load_mission("tiny"), resolved=False)
+    d["models"]["depth_on_server"] = True
+    r = run_mission(load_mission(d), tmp_path / "dos", progress=False, report=False, record=False)
+    m = r.metrics
+    assert m["models"]["depth_on_server"] is True
+    facts = json.loads((r.run_dir / "run.json").read_text())
+    assert facts["server"]["depth_requests"] == facts["server"]["depth_replies"] > 0
+    for n, a in m["agents"].items():
+        assert a["depth_on_server"] is True and a["depth_replies"] == a["depth_calls"] > 0, (n, a)
+        assert a["depth_timeouts"] == 0 and a["depth_wait_median_s"] >= 0.02  # a round trip of 10 ms links
+        # the SLAM is as good as with depth on the agent (tiny: 3-7 cm; the frames' timing differs)
+        assert a["ate_rmse_m"] < 2.5 * tiny_runs[0].metrics["agents"][n]["ate_rmse_m"] + 0.02, (n, a["ate_rmse_m"])
+        # the images went up: more uplink than the local-depth run
+        assert a["bytes_up_exploration"] > tiny_runs[0].metrics["agents"][n]["bytes_up_exploration"]

@@ -53,6 +53,8 @@ def bad(**changes):
     (bad(collab={"dense_interval": [0, 2]}), "collab.dense_interval[0]: expected an integer >= 1"),
     (bad(imu_rate_hz=5, fps=10), "imu_rate_hz: must be >= fps"),
     (bad(realism="blurry"), "realism: "),
+    (bad(models={"depth_on_server": "yes"}), "models.depth_on_server: expected true or false"),
+    (bad(collab={"depth_timeout_s": 0}), "collab.depth_timeout_s: "),
 ])
 def test_validation_errors_name_the_field(d, start):
     with pytest.raises(MissionError) as e:
@@ -137,3 +139,14 @@ def test_import_cgsim_mission_does_not_import_agents_or_server():
             "sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_depth_on_the_server_is_refused_in_distributed_mode(tmp_path):
+    from cgsim.mission.distributed import run_distributed
+    from cgsim.mission.spec import mission_to_dict
+
+    d = mission_to_dict(load_mission("tiny"), resolved=False)
+    d["models"]["depth_on_server"] = True
+    with pytest.raises(MissionError, match="models.depth_on_server: depth on the server runs in deterministic"):
+        run_distributed(load_mission(d), tmp_path / "run", progress=False)
+    assert not (tmp_path / "run").exists()  # refused before anything is written
