@@ -213,7 +213,9 @@ class CollabClient:
         self._no_reply_told = False
         self.refused: str | None = None  # the reason of the server's Bye, once it ended the session
         self.depth_replies: dict[int, DepthReply] = {}  # keyframe id -> the server's depth (depth on the server)
+        self._depth_awaited: set[int] = set()  # ids asked for and not yet taken or given up
         self.depth_requests_sent = 0
+        self.depth_replies_late = 0  # replies to a request given up on (dropped)
         self.state.check(*_counters(endpoint))
 
     # -- sending ---------------------------------------------------------------------------------
@@ -248,12 +250,23 @@ class CollabClient:
                                [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
         if not ok:
             raise ValueError(f"request_depth: keyframe {keyframe_id}: the image does not encode as JPEG")
-        self._queue(DepthRequest(int(keyframe_id), buf.tobytes()))
+        kid = int(keyframe_id)
+        self.depth_replies.pop(kid, None)  # an old answer under the same id is not this one's
+        self._depth_awaited.add(kid)
+        self._queue(DepthRequest(kid, buf.tobytes()))
         self.depth_requests_sent += 1
 
     def take_depth(self, keyframe_id: int) -> DepthReply | None:
         """The server's depth for ``keyframe_id`` once it arrived (removed from the client), else None."""
-        return self.depth_replies.pop(int(keyframe_id), None)
+        rep = self.depth_replies.pop(int(keyframe_id), None)
+        if rep is not None:
+            self._depth_awaited.discard(int(keyframe_id))
+        return rep
+
+    def forget_depth(self, keyframe_id: int) -> None:
+        """Give up on a request: a reply that still comes is dropped (and counted), not kept."""
+        self._depth_awaited.discard(int(keyframe_id))
+        self.depth_replies.pop(int(keyframe_id), None)
 
     def send_encoding(self, keyframe_id: int, timestamp: float, descriptor: np.ndarray,
                       quantization: str = "int8") -> None:
@@ -345,8 +358,11 @@ class CollabClient:
                 self.registered = self.registered or self._init_mid is not None
             elif isinstance(m, Bye) and r.src == self.server_id:
                 self.refused = m.reason or "the server ended the session"
-            elif isinstance(m, DepthReply) and r.src == self.server_id and len(self.depth_replies) < 10000:
-                self.depth_replies[int(m.keyframe_id)] = m
+            elif isinstance(m, DepthReply) and r.src == self.server_id:
+                if int(m.keyframe_id) in self._depth_awaited:
+                    self.depth_replies[int(m.keyframe_id)] = m
+                else:
+                    self.depth_replies_late += 1
         if self.refused is not None:
             log.info("agent %d: the server ended the session: %s", self.agent_id, self.refused)
             for mid in list(self.uploads.values()):

@@ -27,8 +27,8 @@ class ServerDepth:
     name = "server"
 
     def __init__(self, client, pump: Callable[[], None], fallback=None, timeout_s: float = 1.0) -> None:
-        if not timeout_s > 0:
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+        if not 0 < timeout_s <= 60:
+            raise ValueError(f"timeout_s must be in (0, 60] s, got {timeout_s!r}")
         self.client, self.pump, self.fallback, self.timeout_s = client, pump, fallback, float(timeout_s)
         self.frame_index = 0
         self.replies = 0
@@ -44,17 +44,22 @@ class ServerDepth:
         kid = int(self.frame_index)
         clock = self.client.clock
         t0 = clock()
-        self.client.request_depth(kid, rgb)
-        while True:
-            rep = self.client.take_depth(kid)
-            if rep is not None:
-                self.replies += 1
-                self.wait_s.append(clock() - t0)
-                return DepthEstimate(np.asarray(rep.depth, dtype=np.float32),
-                                     None if rep.confidence is None else np.asarray(rep.confidence, np.float32))
-            if clock() - t0 >= self.timeout_s:
-                break
-            self.pump()
+        if self.client.refused is None:  # a server that ended the session answers nothing: no wait
+            self.client.request_depth(kid, rgb)
+            while True:
+                rep = self.client.take_depth(kid)
+                if rep is not None and np.shape(rep.depth) == np.shape(rgb)[:2]:
+                    self.replies += 1
+                    self.wait_s.append(clock() - t0)
+                    return DepthEstimate(np.asarray(rep.depth, dtype=np.float32),
+                                         None if rep.confidence is None else np.asarray(rep.confidence, np.float32))
+                if rep is not None or clock() - t0 >= self.timeout_s or self.client.refused is not None:
+                    break  # a reply of another size is not this image's depth
+                try:
+                    self.pump()
+                except Exception:  # noqa: BLE001 - e.g. ServerRefusedError: the local model answers
+                    break
+            self.client.forget_depth(kid)
         self.timeouts += 1
         if self.fallback is None:
             raise TimeoutError(f"depth on the server: no reply for keyframe {kid} within {self.timeout_s} s")

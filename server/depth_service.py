@@ -3,7 +3,7 @@
 An agent sends a keyframe image (``DepthRequest``: JPEG or PNG), the server runs its depth
 model with the agent's intrinsics from its Init and sends the metric depth back
 (``DepthReply``, uint16 millimetres by default: half the bytes of float32, 1 mm steps up to
-65 m). The agent does not need the model's weights or its compute.
+65 m; farther depth is clipped there). The agent does not need the model's weights or its compute.
 
 The simulated depth model is ground truth plus an error model, so on a server it needs the
 true depth of the image it is asked about: ``ground_truth(agent_id, keyframe_id)`` gives it (a
@@ -21,7 +21,29 @@ from cgsim.comms.messages import DEPTH_UINT16_MM, DepthReply, DepthRequest
 
 __all__ = ["DepthService", "DepthServiceError"]
 
-_MAX_MM = 65.535
+_MAX_MM = float(np.nextafter(np.float32(65.535), np.float32(0)))  # in float32, strictly under the uint16 limit
+_MAX_PIXELS = 4096 * 4096
+
+
+def _declared_size(image: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG's IHDR or a JPEG's SOF marker, read before decoding (a few
+    bytes can declare a huge image); None when the header does not say."""
+    if image.startswith(b"\x89PNG\r\n\x1a\n") and len(image) >= 24 and image[12:16] == b"IHDR":
+        return int.from_bytes(image[16:20], "big"), int.from_bytes(image[20:24], "big")
+    if image.startswith(b"\xff\xd8"):
+        i = 2
+        while i + 9 <= len(image):
+            if image[i] != 0xFF:
+                return None
+            marker = image[i + 1]
+            if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # no length field
+                i += 2
+                continue
+            seg = int.from_bytes(image[i + 2:i + 4], "big")
+            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):  # start of frame
+                return int.from_bytes(image[i + 7:i + 9], "big"), int.from_bytes(image[i + 5:i + 7], "big")
+            i += 2 + seg
+    return None
 
 
 class DepthServiceError(ValueError):
@@ -43,6 +65,10 @@ class DepthService:
     def reply(self, agent_id: int, intrinsics, request: DepthRequest) -> DepthReply:
         import cv2
 
+        size = _declared_size(request.image)
+        if size is not None and (size[0] * size[1] > _MAX_PIXELS or size != (intrinsics.width, intrinsics.height)):
+            raise DepthServiceError(f"agent {agent_id} keyframe {request.keyframe_id}: the image declares "
+                                    f"{size[0]}x{size[1]}, its Init said {intrinsics.width}x{intrinsics.height}")
         buf = np.frombuffer(request.image, dtype=np.uint8)
         bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         if bgr is None:
@@ -60,6 +86,9 @@ class DepthService:
                                         f"(the {getattr(self.model, 'name', 'simulated')} model needs one)")
         est = self.model.estimate(rgb, intrinsics.K, gt_depth=gt)
         d = np.asarray(est.depth, dtype=np.float32)
+        if d.shape != rgb.shape[:2]:
+            raise DepthServiceError(f"agent {agent_id} keyframe {request.keyframe_id}: the model returned depth "
+                                    f"{d.shape}, not the image's {rgb.shape[:2]}")
         d = np.where(np.isfinite(d) & (d > 0), np.minimum(d, _MAX_MM), 0.0).astype(np.float32)
         conf = None if est.confidence is None else np.clip(np.nan_to_num(est.confidence), 0.0, 1.0)
         self.replies += 1

@@ -7,7 +7,11 @@ t_k = k / fps. For each k, every agent (in mission order) gets its dynamic-keyfr
 runs ``SlamAgent.process`` and, if the frame became a keyframe, queues its encoding and pose
 for the server. Then the SimulatedNetwork, all CollabClients and the CollabServer are stepped
 on a ManualClock from t_k to t_{k+1} in ``collab.net_dt_s`` steps; relayed encodings feed
-each agent's DynamicKeyframing. Computation takes no simulation time (lockstep). After the
+each agent's DynamicKeyframing. Computation takes no simulation time (lockstep); the one
+exception is ``models.depth_on_server``, whose round trips are network time: an agent waits
+for its reply while the network (and the clock) moves on, and agents are served one after
+another, so the clock runs ahead of the frame times by the waits (run.json ``clock_lag_s``;
+per-second rates are then over the frames' time, not the clock's). After the
 last frame every agent uploads its submap (reliable ARQ over the lossy links) and the network
 is stepped until all uploads are acknowledged or ``collab.upload_deadline_s`` of simulation
 time has passed; the server's merge stage (GlobalMapStage, run inline, not on a thread) aligns
@@ -485,14 +489,14 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
 
         shutil.rmtree(state)  # a rerun into the same folder starts a fresh server
     depth_service = None
-    frame_gt_depth: dict[int, tuple[int, np.ndarray]] = {}  # agent id -> (frame index, true depth) being processed
+    frame_gt_depth: dict[int, dict[int, np.ndarray]] = {}  # agent id -> {frame index: true depth}, recent frames
     if spec.models.depth_on_server:
         from server.depth_service import DepthService
 
         def true_depth(agent_id: int, keyframe_id: int):
-            # the simulator hook of the server's simulated model: the frame the agent is on
-            v = frame_gt_depth.get(agent_id)
-            return v[1] if v is not None and v[0] == keyframe_id else None
+            # the simulator hook of the server's simulated model: the agent's recent frames (a
+            # request the agent gave up on may still arrive a few frames later)
+            return frame_gt_depth.get(agent_id, {}).get(keyframe_id)
 
         # the server's own instance; requests are served in the order the agents make them,
         # which is the order the local model would see them in
@@ -579,7 +583,10 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
                         bars[i].update(1)
                     continue
                 if depth_service is not None:
-                    frame_gt_depth[lp.agent_id] = (frame.index, np.asarray(gt.depth, dtype=np.float32))
+                    recent = frame_gt_depth.setdefault(lp.agent_id, {})
+                    recent[frame.index] = np.asarray(gt.depth, dtype=np.float32)
+                    for old_k in [j for j in recent if j < frame.index - 20]:
+                        del recent[old_k]
                 lp.process(frame, gt)
                 if bars:
                     bars[i].update(1)
@@ -645,10 +652,17 @@ def run_mission(spec: MissionSpec, out_dir: str | Path | None = None, *, progres
             f.write(f"{t:.4f}," + ",".join("{2},{3},{0},{1}".format(*bw[lp.name][j]) for lp in loops) + "\n")
 
     sim_duration = max(t_frames_end, 1e-9)
+    clock_lag = 0.0
+    if spec.models.depth_on_server and frames_done:
+        # the depth waits ran the clock ahead of the frames: rates over the frames' own time
+        frames_time = float(world.frame_times[frames_done - 1]) + 1.0 / spec.fps
+        clock_lag = t_frames_end - frames_time
+        sim_duration = max(frames_time, 1e-9)
     facts = {
         "mission": spec.name, "mode": "deterministic", "seed": spec.seed, "scene": spec.scene,
         "interrupted": interrupted, "frames_per_agent": frames_done, "sim_duration_s": float(t_frames_end),
         "sim_end_s": float(clock.now), "realism": spec.realism,
+        **({"clock_lag_s": float(clock_lag)} if spec.models.depth_on_server else {}),
         "models": {"depth": cfg.depth.model, "depth_uses_ground_truth": bool(getattr(depth_model, "uses_ground_truth", False)),
                    "encoder": enc_info["used"], "encoder_requested": enc_info["requested"],
                    "encoder_fallback_reason": enc_info["fallback_reason"],

@@ -305,10 +305,19 @@ def test_depth_on_the_server_through_the_mission_links(tiny_runs, tmp_path):
     d = mission_to_dict(load_mission("tiny"), resolved=False)
     d["models"]["depth_on_server"] = True
     r = run_mission(load_mission(d), tmp_path / "dos", progress=False, report=False, record=False)
+    r2 = run_mission(load_mission(d), tmp_path / "dos2", progress=False, report=False, record=False)
+    for n in ("agent_0", "agent_1"):  # still bit-reproducible
+        for f in ("trajectory.txt", "keyframes.txt", "map.ply"):
+            assert (r.run_dir / "agents" / n / f).read_bytes() == (r2.run_dir / "agents" / n / f).read_bytes(), (n, f)
     m = r.metrics
     assert m["models"]["depth_on_server"] is True
     facts = json.loads((r.run_dir / "run.json").read_text())
     assert facts["server"]["depth_requests"] == facts["server"]["depth_replies"] > 0
+    # the waits ran the clock ahead of the frames; rates are over the frames' time
+    frames_time = facts["frames_per_agent"] / 5.0
+    assert facts["clock_lag_s"] == pytest.approx(facts["sim_duration_s"] - frames_time) and facts["clock_lag_s"] > 0
+    a0 = facts["agents"]["agent_0"]
+    assert a0["bytes_up_exploration_per_s"] == pytest.approx(a0["bytes_up_exploration"] / frames_time)
     for n, a in m["agents"].items():
         assert a["depth_on_server"] is True and a["depth_replies"] == a["depth_calls"] > 0, (n, a)
         assert a["depth_timeouts"] == 0 and a["depth_wait_median_s"] >= 0.02  # a round trip of 10 ms links

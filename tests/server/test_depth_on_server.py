@@ -98,3 +98,37 @@ def test_the_service_refuses_a_simulated_model_without_ground_truth():
     np.testing.assert_allclose(rep.depth, np.minimum(ref, 65.535), atol=0.0005 + 1e-6)  # the same model's answer
     with pytest.raises(DepthServiceError, match="does not decode"):
         svc.reply(1, K_SMALL, DepthRequest(6, b"\x89PNG\r\n\x1a\n" + b"\x00" * 20))
+
+
+def test_a_reply_after_the_timeout_is_dropped_and_counted():
+    w = _served_mission(LinkConfig(latency_s=0.1))
+    a = w.add_agent(1)
+    w.run(0.5)
+    local = get_depth_model("oracle")
+    est = ServerDepth(a, pump=lambda: w.run(0.01), fallback=local, timeout_s=0.05)  # under one round trip
+    est.frame_index = 9
+    est.estimate(_image(), K_SMALL.K, gt_depth=_depth(1, 9))
+    assert est.timeouts == 1
+    w.run(1.0)  # the server's answer still comes
+    assert w.server.stats.depth_replies == 1 and a.depth_replies_late == 1 and not a.depth_replies
+
+
+class _FarModel:
+    name, uses_ground_truth = "far", False
+
+    def estimate(self, rgb, K, *, gt_depth=None):
+        return DepthEstimate(np.full(rgb.shape[:2], 80.0, np.float32))
+
+
+def test_far_depth_is_clipped_to_what_the_reply_can_carry():
+    ok, buf = cv2.imencode(".jpg", _image())
+    rep = DepthService(_FarModel()).reply(1, K_SMALL, DepthRequest(1, buf.tobytes()))
+    assert 65.5 < float(rep.depth.max()) <= 65.535
+    assert rep.encode()  # a valid message
+
+
+def test_an_image_declaring_a_huge_size_is_refused_before_decoding():
+    png = bytearray(cv2.imencode(".png", np.zeros((K_SMALL.height, K_SMALL.width, 3), np.uint8))[1].tobytes())
+    png[16:24] = (30000).to_bytes(4, "big") + (30000).to_bytes(4, "big")  # IHDR width, height
+    with pytest.raises(DepthServiceError, match="declares 30000x30000"):
+        DepthService(_FarModel()).reply(1, K_SMALL, DepthRequest(1, bytes(png)))
