@@ -588,11 +588,14 @@ def build_submap_message(agent_id: int, submap_id: int, intrinsics: CameraIntrin
 def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str | Path | None = None, *,
                      config=None, depth_model: str | None = None, encoder: str = "vlad",
                      match_threshold: float = DEFAULT_MATCH_THRESHOLD, max_frames: int | None = None, submap_id: int = 0,
-                     upload_timeout_s: float = 120.0, progress: bool = False) -> dict:
+                     upload_timeout_s: float = 120.0, progress: bool = False, depth_on_server: bool = False,
+                     depth_timeout_s: float = 5.0) -> dict:
     """One SLAM agent on a dataset folder, collaborating through ``client`` (this sends the Init,
     with the dataset's intrinsics). Per frame: dynamic-keyframing advice -> SlamAgent.process -> the new
     keyframe's encoding to the server -> poll for remote encodings. At the end the submap is
     uploaded (reliable, resumable) and the call waits for it (bounded), then says Bye.
+    ``depth_on_server``: keyframe depth comes from the server (agents/server_depth.py), the
+    agent's own model answering after ``depth_timeout_s`` without a reply.
     Returns a small summary dict (also ``out_dir/collab.json`` when given).
     """
     import time
@@ -609,9 +612,19 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
         cfg = cfg.replace(depth={"model": depth_model})
     seq = load_sequence(dataset_dir)
     model = depth_model_from_config(cfg.depth)
-    agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, model)
     enc = get_encoder(encoder)
     dk = DynamicKeyframing(enc, match_threshold, base=(cfg.keyframe.min_interval, cfg.keyframe.max_interval))
+    agent_depth = model
+    if depth_on_server:
+        from .server_depth import ServerDepth
+
+        def pump() -> None:  # a live socket: poll it while the reply travels
+            for e in client.step():
+                dk.on_remote_encoding(e)
+            time.sleep(0.001)
+
+        agent_depth = ServerDepth(client, pump, fallback=model, timeout_s=depth_timeout_s)
+    agent = SlamAgent(cfg, seq.intrinsics, seq.T_cam_imu, agent_depth)
     name = f"agent_{client.agent_id}"
     client.start(name, seq.intrinsics, has_imu=True, software_version="cgsim")
     n = len(seq) if max_frames is None else min(len(seq), int(max_frames))
@@ -622,6 +635,8 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
         for i in range(n):
             frame = seq.frame(i)
             apply_advice(agent, dk.on_frame(frame.rgb))
+            if depth_on_server:
+                agent_depth.frame_index = frame.index  # the request's keyframe id: the dataset frame
             gt = seq.ground_truth(i) if model.uses_ground_truth else None
             T = agent.process(frame, gt)
             if agent.records[-1].is_keyframe:
@@ -657,7 +672,8 @@ def run_collab_agent(dataset_dir: str | Path, client: CollabClient, out_dir: str
         refused = exc
     summary = {"agent_id": client.agent_id, "frames": len(agent.records), "keyframes": len(agent.keyframes),
                "remote_encodings": len(client.remote), "dynamic_matches": dk.matches,
-               "forced_keyframes": dk.forced, "submap_bytes": submap_bytes, "uploaded": done and refused is None}
+               "forced_keyframes": dk.forced, "submap_bytes": submap_bytes, "uploaded": done and refused is None,
+               **(agent_depth.stats() if depth_on_server else {})}
     if refused is not None:
         summary["refused"] = refused.reason
     if out_dir is not None and agent.records:

@@ -13,13 +13,14 @@ simulator hook: the deterministic mission passes the frame's rendered depth). Re
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from cgsim.comms.messages import DEPTH_UINT16_MM, DepthReply, DepthRequest
 
-__all__ = ["DepthService", "DepthServiceError"]
+__all__ = ["DepthService", "DepthServiceError", "DatasetDepth"]
 
 _MAX_MM = float(np.nextafter(np.float32(65.535), np.float32(0)))  # in float32, strictly under the uint16 limit
 _MAX_PIXELS = 4096 * 4096
@@ -93,3 +94,29 @@ class DepthService:
         conf = None if est.confidence is None else np.clip(np.nan_to_num(est.confidence), 0.0, 1.0)
         self.replies += 1
         return DepthReply(int(request.keyframe_id), d, conf, self.depth_format)
+
+
+class DatasetDepth:
+    """The simulator hook of a server process: ``ROOT/<agent name>/`` is the agent's dataset
+    folder (cgsim dataset / a distributed mission's export), and the true depth of keyframe id k
+    is the depth of its frame k. ``names(agent_id)`` gives an agent's name (the server's registry)."""
+
+    def __init__(self, root: str | Path, names: Callable[[int], str | None]) -> None:
+        self.root, self.names = Path(root), names
+        if not self.root.is_dir():
+            raise ValueError(f"--depth-ground-truth {self.root}: not a folder")
+        self._seqs: dict = {}
+
+    def __call__(self, agent_id: int, keyframe_id: int) -> np.ndarray | None:
+        from cgsim.datasets import load_sequence
+
+        name = self.names(agent_id)
+        if not name:
+            return None
+        if name not in self._seqs:
+            folder = self.root / name
+            self._seqs[name] = load_sequence(folder) if folder.is_dir() else None
+        seq = self._seqs[name]
+        if seq is None or not 0 <= keyframe_id < len(seq):
+            return None
+        return seq.depth(int(keyframe_id))

@@ -80,6 +80,43 @@ def load_align_config(path: str | Path):
         raise ValueError(f"align config {p}: {exc}") from None
 
 
+def _depth_service(args: argparse.Namespace):
+    """server.depth_service.DepthService from --depth-model (and its options), or None."""
+    name = getattr(args, "depth_model", None)
+    if not name:
+        return None
+    from cgsim.models.depth import depth_model_names, get_depth_model
+
+    from .depth_service import DatasetDepth, DepthService
+
+    if name not in depth_model_names():
+        raise ValueError(f"--depth-model {name!r}: unknown; known: {', '.join(depth_model_names())}")
+    kw = {"seed": args.depth_seed} if name == "simulated" else {}
+    if getattr(args, "depth_options", None):
+        import json
+
+        try:
+            opts = json.loads(args.depth_options)
+        except ValueError as exc:
+            raise ValueError(f"--depth-options: not JSON ({exc})") from None
+        if not isinstance(opts, dict):
+            raise ValueError(f"--depth-options: expected a JSON mapping, got {opts!r}")
+        kw.update(opts)
+    if getattr(args, "depth_path", None):
+        kw["path"] = args.depth_path
+    try:
+        model = get_depth_model(name, **kw)
+    except (TypeError, ValueError, OSError, RuntimeError) as exc:  # bad options, missing weights
+        raise ValueError(f"--depth-model {name}: {exc}") from None
+    gt = None
+    if getattr(model, "uses_ground_truth", False):
+        if not getattr(args, "depth_ground_truth", None):
+            raise ValueError(f"--depth-model {name} starts from the true depth: give --depth-ground-truth ROOT "
+                             "(ROOT/<agent name>/ the agents' dataset folders)")
+        gt = DatasetDepth(args.depth_ground_truth, lambda aid: None)  # names set once the server exists
+    return DepthService(model, gt)
+
+
 def serve(args: argparse.Namespace) -> int:
     """Run the server described by parsed arguments (see cgsim.cli.server_cmd.add_arguments)."""
     from cgsim.cli.server_cmd import load_key_file
@@ -118,7 +155,10 @@ def serve(args: argparse.Namespace) -> int:
         channel = ImpairedChannel(udp, SERVER_ID, links, seed=seed, clock=clock)
         log.info("impairing the downlinks of agents %s (seed %d)", sorted(links), seed)
     endpoint = make_endpoint(channel, key, clock, state_dir=state, config=config)
-    srv = CollabServer(config, endpoint, merge_stage=stage, state_dir=state)
+    depth = _depth_service(args)
+    srv = CollabServer(config, endpoint, merge_stage=stage, state_dir=state, depth_service=depth)
+    if depth is not None and depth.ground_truth is not None:
+        depth.ground_truth.names = lambda aid: (srv.registry.get(aid).name if srv.registry.get(aid) else None)
     host, port = udp.address
     stop = {"flag": False}
 

@@ -31,6 +31,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
                    help="warn when nothing authenticated came back S seconds after the Init (no server at "
                         "--connect, or one with another key file); the agent goes on trying (default 5)")
+    p.add_argument("--depth-on-server", action="store_true",
+                   help="keyframe depth from the server's model (it needs --depth-model); the agent's own model "
+                        "answers when no reply comes within --depth-timeout")
+    p.add_argument("--depth-timeout", type=float, default=5.0, metavar="S",
+                   help="seconds to wait for the server's depth (default 5)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
@@ -86,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
         summary = run_collab_agent(args.dataset, client, out, config=config, depth_model=args.depth_model,
                                    encoder=args.encoder, match_threshold=args.match_threshold,
                                    max_frames=args.max_frames, upload_timeout_s=args.upload_timeout,
-                                   progress=progress)
+                                   progress=progress, depth_on_server=args.depth_on_server,
+                                   depth_timeout_s=args.depth_timeout)
     except ServerRefusedError as exc:
         if progress:
             print()

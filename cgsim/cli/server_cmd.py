@@ -72,6 +72,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--align-config", default=None, metavar="FILE",
                    help="JSON or YAML mapping of server.align_config.AlignConfig overrides (nested sections "
                         "as mappings), e.g. a mission's `align:` block")
+    p.add_argument("--depth-model", default=None, metavar="NAME",
+                   help="answer agents' depth requests with this model (depth on the server, as the paper: "
+                        "simulated, oracle, depth-pro, depth-anything-v2); default: requests are refused")
+    p.add_argument("--depth-path", default=None, metavar="DIR", help="local weights folder of a transformers model")
+    p.add_argument("--depth-seed", type=int, default=0, help="seed of the simulated model's errors")
+    p.add_argument("--depth-options", default=None, metavar="JSON",
+                   help="the depth model's options as a JSON mapping (e.g. the simulated model's error parameters)")
+    p.add_argument("--depth-ground-truth", default=None, metavar="ROOT",
+                   help="simulated / oracle models: ROOT/<agent name>/ is the agent's dataset folder, whose "
+                        "depth of the requested frame is the truth the model starts from")
     p.add_argument("--impair", default=None, metavar="FILE",
                    help="JSON network impairments applied to what the server sends, per agent node id "
                         "(cgsim.comms.impair; distributed missions write it)")

@@ -141,6 +141,20 @@ def _write_network_files(spec: MissionSpec, run_dir: Path) -> dict:
     return out
 
 
+def _depth_server_args(spec: MissionSpec, ds: Path) -> list[str]:
+    """cgsim server options for ``models.depth_on_server``: the mission's depth model, seeded and
+    configured as the agents' own, with the exported datasets as its simulator hook."""
+    if not spec.models.depth_on_server:
+        return []
+    d = spec.slam_config().depth
+    out = ["--depth-model", d.model, "--depth-seed", str(d.seed), "--depth-ground-truth", str(ds)]
+    if d.options:
+        out += ["--depth-options", json.dumps(dict(d.options))]
+    if getattr(d, "path", None):
+        out += ["--depth-path", str(d.path)]
+    return out
+
+
 def _wait_merge(run_dir: Path, n_uploaded: int, timeout_s: float) -> bool:
     t_end = time.monotonic() + timeout_s
     while time.monotonic() < t_end:
@@ -174,12 +188,7 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
                     merge_timeout_s: float = 600.0) -> "RunResult":
     """Run ``spec`` as processes over UDP on 127.0.0.1 (module docstring); score the run folder."""
     from cgsim.mission.deterministic import RunResult, finish_run, peak_rss_mib
-    from cgsim.mission.spec import MissionError
 
-    if spec.models.depth_on_server:
-        # the processes' server has no simulator hook for the simulated model's true depth yet
-        raise MissionError("models.depth_on_server", "depth on the server runs in deterministic missions only "
-                                                     "(cgsim run without --distributed)")
     t_wall = time.perf_counter()
     run_dir = spec.run_dir(out_dir, distributed=True).resolve()
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -209,7 +218,8 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
     server = subprocess.Popen([sys.executable, "-m", "server.service", "--port", "0", "--host", "127.0.0.1",
                                "--key-file", str(key_file), "--state-dir", str(state), "--out", str(run_dir),
                                "--liveness-timeout", "60", "--log-level", "WARNING",
-                               "--impair", str(net_files["server"]), "--align-config", str(align_file)],
+                               "--impair", str(net_files["server"]), "--align-config", str(align_file),
+                               *_depth_server_args(spec, ds)],
                               cwd=str(_repo_root()), env=env, stdout=subprocess.PIPE, stderr=open(run_dir / "server.log", "w"),
                               text=True)
     interrupted = False
@@ -308,7 +318,7 @@ def _collect_facts(spec, run_dir: Path, ds: Path, interrupted: bool, server_stat
             "interrupted": interrupted, "frames_per_agent": frames, "sim_duration_s": spec_dur,
             "sim_end_s": spec_dur,
             "models": next(iter(agents.values()), {}).get("models", {}) | {
-                "view_alignment": spec.models.view_alignment,
+                "view_alignment": spec.models.view_alignment, "depth_on_server": bool(spec.models.depth_on_server),
                 "align_overrides": "applied (server.service --align-config align.json)" if spec.align else None,
                 "network": "loopback UDP with the mission's per-link impairments (cgsim.comms.impair, seeded)"},
             "agents": agents, "server": server_stats, "bandwidth_csv": "bandwidth.csv"}
@@ -363,7 +373,16 @@ def agent_main(argv: list[str] | None = None) -> int:
         channel = ImpairedChannel(udp, args.agent_id, links, seed=seed, clock=clock)
         up_link = channel.link(SERVER_ID)
     client = CollabClient(args.agent_id, make_agent_endpoint(args.agent_id, channel, key, clock))
-    loop = AgentLoop(args.agent, args.agent_id, cfg, seq.intrinsics, seq.T_cam_imu, depth_model, encoder, client,
+    agent_depth = depth_model
+    if spec.models.depth_on_server:
+        from agents.server_depth import ServerDepth
+
+        def pump() -> None:  # the live socket: poll (relayed encodings included) while the reply travels
+            loop.poll()
+            time.sleep(0.001)
+
+        agent_depth = ServerDepth(client, pump, fallback=depth_model, timeout_s=max(spec.collab.depth_timeout_s, 5.0))
+    loop = AgentLoop(args.agent, args.agent_id, cfg, seq.intrinsics, seq.T_cam_imu, agent_depth, encoder, client,
                      dynamic=enc_info["dynamic_keyframing"], match_threshold=spec.collab.match_threshold,
                      encode_every=spec.collab.encode_every, dense_interval=spec.collab.dense_interval)
     if not seq.T_cam_imu_known:
@@ -440,6 +459,7 @@ def agent_main(argv: list[str] | None = None) -> int:
            "dynamic_matches": loop.dk.matches if loop.dk else 0, "forced_keyframes": loop.dk.forced if loop.dk else 0,
            "submap_bytes": s.submap_bytes, "uploaded": uploaded, "upload_sim_seconds": s.upload_sim_seconds,
            "upload_retries": client.upload_retries, "depth_calls": loop.agent.depth_calls,
+           **(agent_depth.stats() if hasattr(agent_depth, "stats") else {}),
            "bytes_up_exploration": explore_up, "bytes_up_exploration_per_s": explore_up / explore_s,
            "bytes_up_exploration_by_type": explore_by_type, "pose_updates_sent": client.poses_sent,
            "uplink_impairment": None if up_link is None else {

@@ -134,8 +134,8 @@ class ModelsSpec:
     depth_on_server: bool = False
     """Run the depth model on the server, as the paper does: each keyframe image goes up as a
     DepthRequest and the depth comes back as a DepthReply over the agent's simulated link
-    (agents/server_depth.py, server/depth_service.py); the wait is simulated time. Deterministic
-    missions only."""
+    (agents/server_depth.py, server/depth_service.py); the wait is simulated time (distributed:
+    wall-clock, the server process reading the true depth from the exported datasets)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -55,3 +55,20 @@ def test_tiny_mission_distributed(tmp_path):
     assert facts["agent_0"]["uplink_impairment"]["dropped"].get("loss", 0) == 0
     for n in ("agent_0", "agent_1"):
         assert 0 < facts[n]["bytes_up_exploration"] < facts[n]["bytes_up"]
+
+
+def test_tiny_mission_distributed_with_depth_on_the_server(tmp_path):
+    """models.depth_on_server over real sockets: the server process runs the mission's depth
+    model (its simulator hook: the exported datasets), the agent processes ask it at keyframes."""
+    from cgsim.mission.spec import mission_to_dict
+
+    d = mission_to_dict(load_mission("tiny"), resolved=False)
+    d["models"]["depth_on_server"] = True
+    r = run_distributed(load_mission(d), tmp_path / "dist", progress=False, record=False, agent_timeout_s=240,
+                        merge_timeout_s=120)
+    m = json.loads((r.run_dir / "metrics.json").read_text())
+    assert m["models"]["depth_on_server"] is True and not m["interrupted"]
+    for n, a in m["agents"].items():
+        assert a["depth_on_server"] is True and a["depth_replies"] == a["depth_calls"] > 0, (n, a)
+        assert a["depth_timeouts"] == 0 and math.isfinite(a["ate_rmse_m"]) and a["uploaded"] is True, n
+    assert "--depth-model" not in (r.run_dir / "server.log").read_text()  # it started (no usage error)

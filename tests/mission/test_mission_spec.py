@@ -140,13 +140,3 @@ def test_import_cgsim_mission_does_not_import_agents_or_server():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
 
-
-def test_depth_on_the_server_is_refused_in_distributed_mode(tmp_path):
-    from cgsim.mission.distributed import run_distributed
-    from cgsim.mission.spec import mission_to_dict
-
-    d = mission_to_dict(load_mission("tiny"), resolved=False)
-    d["models"]["depth_on_server"] = True
-    with pytest.raises(MissionError, match="models.depth_on_server: depth on the server runs in deterministic"):
-        run_distributed(load_mission(d), tmp_path / "run", progress=False)
-    assert not (tmp_path / "run").exists()  # refused before anything is written

@@ -132,3 +132,29 @@ def test_an_image_declaring_a_huge_size_is_refused_before_decoding():
     png[16:24] = (30000).to_bytes(4, "big") + (30000).to_bytes(4, "big")  # IHDR width, height
     with pytest.raises(DepthServiceError, match="declares 30000x30000"):
         DepthService(_FarModel()).reply(1, K_SMALL, DepthRequest(1, bytes(png)))
+
+
+def test_server_options_for_depth_are_checked_with_the_option_named(tmp_path):
+    import argparse
+
+    from server.depth_service import DatasetDepth
+    from server.service import _depth_service
+
+    def args(**kw):
+        base = dict(depth_model=None, depth_seed=0, depth_options=None, depth_path=None, depth_ground_truth=None)
+        return argparse.Namespace(**{**base, **kw})
+
+    assert _depth_service(args()) is None
+    with pytest.raises(ValueError, match="--depth-model 'magic': unknown"):
+        _depth_service(args(depth_model="magic"))
+    with pytest.raises(ValueError, match="give --depth-ground-truth ROOT"):
+        _depth_service(args(depth_model="simulated"))
+    with pytest.raises(ValueError, match="--depth-options: not JSON"):
+        _depth_service(args(depth_model="oracle", depth_ground_truth=str(tmp_path), depth_options="{bad"))
+    with pytest.raises(ValueError, match="--depth-model simulated: "):
+        _depth_service(args(depth_model="simulated", depth_ground_truth=str(tmp_path), depth_options='{"bogus": 1}'))
+    with pytest.raises(ValueError, match="not a folder"):
+        _depth_service(args(depth_model="oracle", depth_ground_truth=str(tmp_path / "none")))
+    svc = _depth_service(args(depth_model="simulated", depth_seed=3, depth_ground_truth=str(tmp_path)))
+    assert svc.model.seed == 3 and isinstance(svc.ground_truth, DatasetDepth)
+    assert svc.ground_truth(1, 0) is None  # no agent name known yet: no truth, the request is counted
