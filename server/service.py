@@ -80,6 +80,19 @@ def load_align_config(path: str | Path):
         raise ValueError(f"align config {p}: {exc}") from None
 
 
+def _import_pycolmap_first() -> None:
+    """Import pycolmap (the merge's geometry) before our signal handlers are installed.
+
+    Its import installs glog's failure signal handler, SIGTERM included. Imported lazily by the
+    first merge that aligns two submaps, it replaced the server's handler: a server that had
+    merged two agents died on SIGTERM with a glog stack trace (exit -15) instead of flushing its
+    state and exiting 0. Installed after it, ours win."""
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:  # optional: the geometric aligner reports its absence itself
+        pass
+
+
 def _depth_service(args: argparse.Namespace):
     """server.depth_service.DepthService from --depth-model (and its options), or None."""
     name = getattr(args, "depth_model", None)
@@ -165,6 +178,7 @@ def serve(args: argparse.Namespace) -> int:
     def on_signal(signum, _frame):
         stop["flag"] = True
 
+    _import_pycolmap_first()
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     print(f"cgsim server listening on {host}:{port}", flush=True)
     log.info("state in %s, merge stage: %s", state, args.merge)

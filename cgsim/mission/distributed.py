@@ -268,6 +268,7 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
         for p in procs:
             _stop(p, signal.SIGTERM, 10.0)
         _stop(server, signal.SIGTERM, 30.0)
+    server_exit = server.returncode  # 0: it flushed its state on SIGTERM
     server_stats = {}
     reg = state / "registry.json"
     if reg.is_file():
@@ -278,6 +279,7 @@ def run_distributed(spec: MissionSpec, out_dir: str | Path | None = None, *, pro
     facts = _collect_facts(spec, run_dir, ds, interrupted, server_stats, exit_codes)
     facts["timing"] = timings
     facts["merge_complete"] = bool(merged_all)
+    facts["server_exit_code"] = server_exit
     facts["peak_rss_mib"] = max(peak_rss_mib(), peak_rss_mib(children=True))
     (run_dir / "run.json").write_text(jsonio.dumps(facts, indent=1))
     res = finish_run(run_dir, t_wall, report=report, record=spec.record if record is None else record,

@@ -45,6 +45,8 @@ def test_tiny_mission_distributed(tmp_path):
         assert a["imu_scale"]["windows"] == 2, n  # the agent process kept the IMU it read (imu0/data.csv)
     assert (d / "global_map.ply").is_file() and (d / "report.md").is_file()
     assert m["server"].get("submaps_received") == 2
+    # after merging both (pycolmap loaded), the server still flushed and exited 0 on SIGTERM
+    assert json.loads((d / "run.json").read_text())["server_exit_code"] == 0
     assert "loopback" in m["models"]["network"] and "impairments" in m["models"]["network"]
     assert m["models"]["align_overrides"].startswith("applied")  # tiny.yaml has an `align:` block
     assert json.loads((d / "align.json").read_text())["pose_iters"] == 30

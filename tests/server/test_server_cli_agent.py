@@ -47,8 +47,12 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
     cfg = tmp_path / "slam.yaml"
     cfg.write_text("mapping: {iterations_per_keyframe: 4}\ntracking: {gn_iterations: 4}\n")
     state = tmp_path / "state"
+    truth = tmp_path / "truth"  # the depth service's simulator hook: ROOT/<agent name>/ is its dataset
+    truth.mkdir()
+    (truth / "agent_1").symlink_to(ds / "agent_0")
     srv = subprocess.Popen(_cgsim("server", "--port", "0", "--key-file", str(key), "--state-dir", str(state),
-                                  "--merge", "globalmap", "--log-level", "WARNING"),
+                                  "--merge", "globalmap", "--log-level", "WARNING",
+                                  "--depth-model", "oracle", "--depth-ground-truth", str(truth)),
                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         line = _readline(srv, timeout_s=120)
@@ -62,6 +66,16 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
         summary = json.loads((out / "collab.json").read_text())
         assert summary["uploaded"] is True and summary["frames"] == 7 and summary["keyframes"] >= 1  # 1.2 s at 5 fps
         assert (out / "map.ply").is_file()
+        assert "depth_replies" not in summary  # its own depth model
+        # a second agent asks the server for its keyframe depth (the paper's arrangement)
+        out1 = tmp_path / "agent1"
+        a = subprocess.run(_cgsim("agent", "--connect", addr, "--key-file", str(key), "--dataset", str(ds / "agent_0"),
+                                  "--agent-id", "1", "--out", str(out1), "--config", str(cfg), "--upload-timeout", "60",
+                                  "--depth-on-server", "--depth-timeout", "20"),
+                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+        assert a.returncode == 0, (a.stdout[-2000:], a.stderr[-2000:])
+        s1 = json.loads((out1 / "collab.json").read_text())
+        assert s1["uploaded"] is True and s1["depth_replies"] == s1["keyframes"] >= 1 and s1["depth_timeouts"] == 0
         assert srv.poll() is None  # the server kept running
     finally:
         srv.send_signal(signal.SIGTERM)
@@ -71,12 +85,12 @@ def test_cgsim_agent_uploads_its_submap_to_a_cgsim_server(tmp_path):
             srv.kill()
             srv.wait()
             raise
-    assert rc == 0
+    assert rc == 0, srv.stderr.read()[-3000:]
     stored = state / "submaps" / "agent00_submap000000.cgsm"
     assert stored.is_file() and stored.stat().st_size == summary["submap_bytes"]
     reg = json.loads((state / "registry.json").read_text())
     assert reg["registry"]["agents"]["0"]["name"] == "agent_0"
     # the global map stage writes a mission run folder's layout to STATE_DIR/merged (not global/global/)
     merged = json.loads((state / "merged" / "summary.json").read_text())
-    assert merged["merged"] == ["agent_0"] and (state / "merged" / "global_map.ply").is_file()
+    assert merged["merged"][0] == "agent_0" and (state / "merged" / "global_map.ply").is_file()
     assert (state / "merged" / merged["agent_files"]["agent_0"]).is_file()
