@@ -24,6 +24,7 @@ __all__ = ["DepthService", "DepthServiceError", "DatasetDepth"]
 
 _MAX_MM = float(np.nextafter(np.float32(65.535), np.float32(0)))  # in float32, strictly under the uint16 limit
 _MAX_PIXELS = 4096 * 4096
+_MAX_KEPT = 20000  # answered depths kept per agent for the overlap graph (~1.5 GB at 160x120 at most)
 
 
 def _declared_size(image: bytes) -> tuple[int, int] | None:
@@ -62,6 +63,8 @@ class DepthService:
                              "(a simulator's): give DepthService a ground_truth lookup, or serve a real model")
         self.model, self.ground_truth, self.depth_format = model, ground_truth, depth_format
         self.replies = 0
+        self.answered: dict[int, dict[int, np.ndarray]] = {}
+        """agent id -> {keyframe id: the depth sent} (the overlap graph uses it once the submap arrives)."""
 
     def reply(self, agent_id: int, intrinsics, request: DepthRequest) -> DepthReply:
         import cv2
@@ -93,7 +96,16 @@ class DepthService:
         d = np.where(np.isfinite(d) & (d > 0), np.minimum(d, _MAX_MM), 0.0).astype(np.float32)
         conf = None if est.confidence is None else np.clip(np.nan_to_num(est.confidence), 0.0, 1.0)
         self.replies += 1
-        return DepthReply(int(request.keyframe_id), d, conf, self.depth_format)
+        rep = DepthReply(int(request.keyframe_id), d, conf, self.depth_format)
+        mine = self.answered.setdefault(int(agent_id), {})
+        if len(mine) < _MAX_KEPT or int(request.keyframe_id) in mine:
+            mine[int(request.keyframe_id)] = np.asarray(rep.depth, dtype=np.float32)  # as the agent got it
+        return rep
+
+    def depths_for(self, agent_id: int, keyframe_ids) -> dict[int, np.ndarray]:
+        """{index into keyframe_ids: depth} for the keyframes this service answered."""
+        mine = self.answered.get(int(agent_id), {})
+        return {k: mine[int(i)] for k, i in enumerate(keyframe_ids) if int(i) in mine}
 
 
 class DatasetDepth:

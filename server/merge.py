@@ -689,7 +689,7 @@ class GlobalMap:
 
         names = self.merged
         subs = {n: self.submaps[n] for n in names}
-        depths = {n: (np.stack([s.keyframe_depth(k) for k in range(len(s))]) if len(s)
+        depths = {n: (np.stack([self._overlap_depth(s, k) for k in range(len(s))]) if len(s)
                       else np.zeros((0,) + s.images.shape[1:3], np.float32)) for n, s in subs.items()}
         if getattr(self, "_overlap_cache", None) is None:  # a GlobalMap pickled before the cache existed
             self._overlap_cache = {}
@@ -698,6 +698,17 @@ class GlobalMap:
                                  {n: s.intrinsics for n, s in subs.items()},
                                  {n: s.timestamps for n, s in subs.items()}, self.config.overlap,
                                  cache=cache, tokens={n: (id(s), s.timestamps.tobytes()) for n, s in subs.items()})
+
+    @staticmethod
+    def _overlap_depth(s: Submap, k: int) -> np.ndarray:
+        """Keyframe k's depth for the overlap graph: the server's own estimate of its image when
+        it has one (depth on the server), else the depth rendered from the submap."""
+        est = getattr(s, "estimated_depths", None)
+        if est and k in est and np.shape(est[k]) == s.images.shape[1:3]:
+            d = np.array(est[k], dtype=np.float32)
+            d[~np.isfinite(d) | (d < 0.3)] = 0.0  # as keyframe_depth: monocular depth fails up close
+            return d
+        return s.keyframe_depth(k)
 
     def agent_index(self) -> dict[str, int]:
         """File index per agent: the number in names like 'agent_3', else the arrival order."""

@@ -23,6 +23,8 @@ counts the failure (server.guard): one bad message never stops the server.
 
 from __future__ import annotations
 
+import dataclasses
+
 import logging
 import queue
 import threading
@@ -719,6 +721,10 @@ class CollabServer:
             name = f"{name}_submap{int(m.submap_id)}"
         try:
             sub = to_server_submap(m, name, self.cache.keyframe_lookup(src))
+            if self.depth_service is not None:  # depth on the server: the keyframes' own depth, for the overlaps
+                est = self.depth_service.depths_for(src, sub.keyframe_ids)
+                if est:
+                    sub = dataclasses.replace(sub, estimated_depths=est)
         except (SubmapDecodeError, ValueError) as exc:
             self.stats.submaps_rejected += 1
             self.guard.count("submap_decode_error", detail=f"agent {src} submap {m.submap_id}: {exc}")

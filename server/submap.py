@@ -33,6 +33,9 @@ class Submap:
     depths [K, H, W] float32 metric z-depth (0 = unknown), optional.
     T_world_cam_gt [K, 4, 4], optional ground truth, used only for scoring.
     frame_timestamps [F], frame_poses [F, 4, 4] (T_submap_cam): optional full trajectory.
+    estimated_depths: {keyframe index k: [H, W] metric depth} the server's own depth model
+    gave for keyframe k's image (depth on the server), optional; the overlap graph prefers it
+    to the rendered depth (an agent's drifting map renders its walls at several places).
 
     Agents do not upload depth (the wire format has none), so :meth:`keyframe_depths` renders
     it from the submap's own Gaussians at the keyframe poses when ``depths`` is None: metric,
@@ -51,6 +54,7 @@ class Submap:
     T_world_cam_gt: np.ndarray | None = None
     frame_timestamps: np.ndarray | None = None
     frame_poses: np.ndarray | None = None
+    estimated_depths: dict | None = field(default=None, compare=False)
     _rendered: dict = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:

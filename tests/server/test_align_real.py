@@ -132,3 +132,27 @@ def test_saved_overlaps_name_the_submaps_keyframes(tmp_path):
 
     gm.config = dataclasses.replace(gm.config, overlap=dataclasses.replace(gm.config.overlap, enabled=False))
     assert "overlaps" not in gm.save(tmp_path) and not (tmp_path / "overlaps.csv").exists()
+
+
+def test_the_overlap_graph_prefers_the_servers_own_keyframe_depth():
+    # depth on the server: the depth the server computed for a keyframe's image replaces the
+    # depth rendered from the (possibly drift-distorted) submap; here zeros make that visible
+    import dataclasses
+
+    s0, s1 = real_submaps()
+    base = GlobalMap()
+    base.add(s0)
+    base.add(s1)
+    assert len(base.overlap_graph()) > 0
+    blind = {k: np.zeros(s1.images.shape[1:3], np.float32) for k in range(len(s1))}
+    s1b = dataclasses.replace(s1, estimated_depths=blind)
+    gm = GlobalMap()
+    gm.add(s0)
+    gm.add(s1b)
+    assert gm.merged == ["agent_0", "agent_1"]  # the alignment still uses the rendered depth
+    assert len(gm.overlap_graph()) == 0          # the overlaps use the given one
+    truth = dict(enumerate(TRUE_DEPTH[((0.003, 0.1), 0)][1]))
+    gm2 = GlobalMap()
+    gm2.add(s0)
+    gm2.add(dataclasses.replace(s1, estimated_depths=truth))
+    assert len(gm2.overlap_graph()) > 0

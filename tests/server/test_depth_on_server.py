@@ -158,3 +158,22 @@ def test_server_options_for_depth_are_checked_with_the_option_named(tmp_path):
     svc = _depth_service(args(depth_model="simulated", depth_seed=3, depth_ground_truth=str(tmp_path)))
     assert svc.model.seed == 3 and isinstance(svc.ground_truth, DatasetDepth)
     assert svc.ground_truth(1, 0) is None  # no agent name known yet: no truth, the request is counted
+
+
+def test_the_answered_depths_reach_the_merge_stage_for_the_overlap_graph():
+    from test_server_fixtures import tiny_submap
+
+    got = []
+    w = Mission(merge_stage=got.append)
+    w.server.depth_service = DepthService(get_depth_model("oracle"), ground_truth=_depth)
+    a = w.add_agent(1)
+    w.run(0.3)
+    for kid in (0, 2):  # keyframes 0 and 2 of the submap below (its ids: 0, 1, 2)
+        a.request_depth(kid, _image(kid))
+    w.run(0.5, until=lambda: len(a.depth_replies) == 2)
+    a.upload_submap(tiny_submap(1, 0, k=3))
+    w.run(3.0, until=lambda: bool(got))
+    assert len(got) == 1
+    est = got[0].estimated_depths
+    assert sorted(est) == [0, 2]  # keyframe 1 was never asked for: rendered depth there
+    np.testing.assert_allclose(est[2], _depth(1, 2), atol=0.0005 + 1e-6)
