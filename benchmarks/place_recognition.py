@@ -317,8 +317,8 @@ def main(argv=None) -> int:
             if a.map_run is not None:
                 from cgsim.types import CameraIntrinsics
 
-                K_small = CameraIntrinsics.from_fov(160, 120, 60.0).K  # the missions' camera
-                M, info = prm.map_overlap_matrix(Path(a.map_run), agent, a.kf_dt, K_small)
+                M, info = prm.map_overlap_matrix(Path(a.map_run), agent, a.kf_dt,
+                                                 CameraIntrinsics.from_fov(160, 120, 60.0))  # the missions' camera
                 results[res_name]["scoring"]["map_overlap"] = pair_metrics(M, pairs, cov, agent, C)
                 results[res_name]["map_overlap_run"] = info
             results[res_name]["query"] = query_metrics(S.astype(np.float64), C, agent)

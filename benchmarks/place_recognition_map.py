@@ -59,25 +59,24 @@ def check_run(run_dir: Path, scene: str, profiles: list[str], duration: float, s
                          f"cameras) = {got} is not the benchmark's {want}")
 
 
-def map_overlap_matrix(run_dir: Path, agent: np.ndarray, kf_dt: float, K: np.ndarray) -> tuple[np.ndarray, dict]:
-    """Predicted overlap [n, n] of the benchmark keyframes from the run's merged map."""
+def map_overlap_matrix(run_dir: Path, agent: np.ndarray, kf_dt: float, intr) -> tuple[np.ndarray, dict]:
+    """Predicted overlap [n, n] of the benchmark keyframes from the run's merged map; ``intr``:
+    the missions' camera (a CameraIntrinsics, 160x120 as check_run requires)."""
     import json
-
-    import torch
 
     from cgsim.datasets import read_tum_trajectory
     from cgsim.geometry import se3_inverse
     from cgsim.models.covisibility import symmetric_covisibility_matrix
     from cgsim.splat.ply import read_ply
-    from cgsim.splat.rasterize import render
     from server.align_config import OverlapConfig
+    from server.submap import MIN_DEPTH_M, render_depth
 
     run_dir = Path(run_dir)
     summary = json.loads((run_dir / "summary.json").read_text())
     files = summary.get("agent_files", {})
     n = len(agent)
     T = np.tile(np.eye(4), (n, 1, 1))
-    D = np.zeros((n, 120, 160), np.float32)
+    D = np.zeros((n, intr.height, intr.width), np.float32)
     merged = np.zeros(n, bool)
     for a in np.unique(agent):
         name = f"agent_{a}"
@@ -95,17 +94,15 @@ def map_overlap_matrix(run_dir: Path, agent: np.ndarray, kf_dt: float, K: np.nda
                 raise SystemExit(f"{run_dir}: agent {name} has no frame at {k * kf_dt:.3f} s")
             m = int(np.argmin(np.abs(tk - tf[f])))
             T[i] = Tg[m] @ se3_inverse(Tk[m]) @ Tf[f]
-            with torch.no_grad():
-                o = render(g, Tf[f], K, 160, 120)
-            d = o.depth.numpy().astype(np.float32)
-            d[(o.opacity.numpy() < 0.7) | ~np.isfinite(d) | (d < 0.3)] = 0.0
+            d = render_depth(g, Tf[f], intr)  # as the server renders a keyframe's depth
+            d[~np.isfinite(d) | (d < MIN_DEPTH_M)] = 0.0
             D[i] = d
             merged[i] = True
     # the run's own overlap settings (its merge's summary), else the defaults
     from agents.config import from_dict
 
     oc = from_dict(OverlapConfig, (summary.get("align_config") or {}).get("overlap") or {})
-    M = symmetric_covisibility_matrix(T, D, K, T, D, K, rel_tol=oc.rel_tol, abs_tol=oc.abs_tol_m, stride=oc.stride,
+    M = symmetric_covisibility_matrix(T, D, intr, T, D, intr, rel_tol=oc.rel_tol, abs_tol=oc.abs_tol_m, stride=oc.stride,
                                       facing=oc.facing)
     M[~merged] = 0.0
     M[:, ~merged] = 0.0

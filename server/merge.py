@@ -703,12 +703,8 @@ class GlobalMap:
     def _overlap_depth(s: Submap, k: int) -> np.ndarray:
         """Keyframe k's depth for the overlap graph: the server's own estimate of its image when
         it has one (depth on the server), else the depth rendered from the submap."""
-        est = getattr(s, "estimated_depths", None)
-        if est and k in est and np.shape(est[k]) == s.images.shape[1:3]:
-            d = np.array(est[k], dtype=np.float32)
-            d[~np.isfinite(d) | (d < 0.3)] = 0.0  # as keyframe_depth: monocular depth fails up close
-            return d
-        return s.keyframe_depth(k)
+        d = s.keyframe_depth(k, source="estimated")
+        return s.keyframe_depth(k) if d is None else d
 
     def agent_index(self) -> dict[str, int]:
         """File index per agent: the number in names like 'agent_3', else the arrival order."""
@@ -759,8 +755,7 @@ class GlobalMap:
 
         t0 = time.perf_counter()
         try:
-            g = self.overlap_graph() if len(self.merged) >= 2 else OverlapGraph((), np.zeros(0), (), np.zeros(0),
-                                                                                 np.zeros(0))
+            g = self.overlap_graph() if len(self.merged) >= 2 else OverlapGraph.empty()
             write_overlaps(path, g, comment=f"merged agents: {', '.join(self.merged)}")
             summary["overlaps"] = {"file": "overlaps.csv", "pairs": len(g), "overlapping": g.count_at(oc.threshold),
                                    "threshold": oc.threshold, "seconds": time.perf_counter() - t0}

@@ -61,9 +61,9 @@ class OverlapGraph:
     def count_at(self, threshold: float) -> int:
         return int(np.sum(self.overlap >= threshold))
 
-
-def _empty(seconds: float = 0.0) -> OverlapGraph:
-    return OverlapGraph((), np.zeros(0), (), np.zeros(0), np.zeros(0), seconds)
+    @classmethod
+    def empty(cls, seconds: float = 0.0) -> "OverlapGraph":
+        return cls((), np.zeros(0), (), np.zeros(0), np.zeros(0), seconds)
 
 
 def keyframe_overlaps(poses: dict[str, np.ndarray], depths: dict[str, np.ndarray], intrinsics: dict,
@@ -99,7 +99,7 @@ def keyframe_overlaps(poses: dict[str, np.ndarray], depths: dict[str, np.ndarray
             ii, jj = np.nonzero(S >= config.min_overlap)
             rows += [(a, float(stamps[a][i]), b, float(stamps[b][j]), float(S[i, j])) for i, j in zip(ii, jj)]
     if not rows:
-        return _empty(time.perf_counter() - t0)
+        return OverlapGraph.empty(time.perf_counter() - t0)
     rows.sort(key=lambda r: (-r[4], r[0], r[1], r[2], r[3]))
     return OverlapGraph(tuple(r[0] for r in rows), np.array([r[1] for r in rows]), tuple(r[2] for r in rows),
                         np.array([r[3] for r in rows]), np.array([r[4] for r in rows]), time.perf_counter() - t0)

@@ -15,6 +15,28 @@ from cgsim.splat.gaussian_map import GaussianMap
 from cgsim.types import CameraIntrinsics
 
 
+MIN_DEPTH_M = 0.3
+"""Depth below this is unknown on the server (monocular depth fails at close range)."""
+MIN_OPACITY = 0.7
+"""Rendered pixels with less accumulated opacity than this have unknown depth."""
+
+
+def render_depth(gaussians, T_submap_cam: np.ndarray, intrinsics, min_opacity: float = MIN_OPACITY) -> np.ndarray:
+    """Metric z-depth [H, W] of ``gaussians`` seen from ``T_submap_cam`` (0 where the
+    accumulated opacity is below ``min_opacity``): how the server gets depth from a submap."""
+    import torch
+
+    from cgsim.splat.rasterize import render
+
+    if len(gaussians) == 0:
+        return np.zeros((intrinsics.height, intrinsics.width), dtype=np.float32)
+    with torch.no_grad():
+        o = render(gaussians, T_submap_cam, intrinsics.K, intrinsics.width, intrinsics.height)
+    d = o.depth.detach().cpu().numpy().astype(np.float32)
+    d[o.opacity.detach().cpu().numpy() < min_opacity] = 0.0
+    return d
+
+
 class SubmapError(ValueError):
     """A submap with inconsistent shapes or values (the message names the field)."""
 
@@ -120,18 +142,25 @@ class Submap:
     def has_depth(self) -> bool:
         return self.depths is not None
 
-    def keyframe_depth(self, k: int, min_depth: float = 0.3, min_opacity: float = 0.7,
+    def keyframe_depth(self, k: int, min_depth: float = MIN_DEPTH_M, min_opacity: float = MIN_OPACITY,
                        source: str = "auto") -> np.ndarray | None:
         """Metric z-depth [H, W] of keyframe ``k`` (0 = unknown).
 
         source: "given" (``depths``, None without), "render" (from the Gaussians at the
         keyframe pose, pixels with accumulated opacity < ``min_opacity`` unknown), "auto"
-        (given if present, else rendered). Depth below ``min_depth`` is set unknown either way
-        (monocular depth fails at close range). Rendered maps are cached per keyframe.
+        (given if present, else rendered), "estimated" (``estimated_depths[k]``, the server's
+        own model's, None without one of the images' size). Depth below ``min_depth`` is set
+        unknown either way (monocular depth fails at close range). Rendered maps are cached
+        per keyframe.
         """
-        if source not in ("auto", "given", "render"):
-            raise ValueError(f"keyframe_depth: source must be auto, given or render, got {source!r}")
-        if source == "given" or (source == "auto" and self.depths is not None):
+        if source not in ("auto", "given", "render", "estimated"):
+            raise ValueError(f"keyframe_depth: source must be auto, given, render or estimated, got {source!r}")
+        if source == "estimated":
+            est = (self.estimated_depths or {}).get(int(k))
+            if est is None or np.shape(est) != self.images.shape[1:3]:
+                return None
+            d = np.array(est, dtype=np.float32)
+        elif source == "given" or (source == "auto" and self.depths is not None):
             if self.depths is None:
                 return None
             d = self.depths[k].copy()
@@ -148,18 +177,7 @@ class Submap:
         return d
 
     def _render_depth(self, k: int, min_opacity: float) -> np.ndarray:
-        import torch
-
-        from cgsim.splat.rasterize import render
-
-        if len(self.gaussians) == 0:
-            return np.zeros(self.images.shape[1:3], dtype=np.float32)
-        intr = self.intrinsics
-        with torch.no_grad():
-            o = render(self.gaussians, self.T_submap_cam[k], intr.K, intr.width, intr.height)
-        d = o.depth.detach().cpu().numpy().astype(np.float32)
-        d[o.opacity.detach().cpu().numpy() < min_opacity] = 0.0
-        return d
+        return render_depth(self.gaussians, self.T_submap_cam[k], self.intrinsics, min_opacity)
 
     def neighbours(self, index: int, n: int) -> np.ndarray:
         """Keyframe indices ``index-n .. index+n`` clipped to the submap, in temporal order.

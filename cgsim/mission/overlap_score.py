@@ -12,6 +12,7 @@ are also ranked by the cosine of the agents' keyframe encodings (appearance alon
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -24,13 +25,12 @@ COVISIBLE = 0.3
 
 
 def _ranking(scores: np.ndarray, positive: np.ndarray) -> dict:
-    from cgsim.models.place_recognition import precision_recall
+    from cgsim.models.place_recognition import precision_at_recall, precision_recall
 
-    p, r, t = precision_recall(scores, positive)
-    ok = r >= 0.6 - 1e-12
-    i = int(np.argmax(np.where(ok, p, -1.0)))
+    p06, t06 = precision_at_recall(scores, positive, 0.6)
+    p, r, _ = precision_recall(scores, positive)
     good = p >= 0.95
-    return {"precision_at_recall_0.6": float(p[i]), "threshold_at_recall_0.6": float(t[i]),
+    return {"precision_at_recall_0.6": p06, "threshold_at_recall_0.6": t06,
             "recall_at_precision_0.95": float(r[good].max()) if good.any() else 0.0,
             "average_precision": float(np.sum(np.diff(np.r_[0.0, r]) * p))}
 
@@ -78,8 +78,6 @@ def score_overlaps(run_dir: str | Path, names: list[str], cameras: dict, thresho
     from cgsim.mission.rescore import _gt_at
     from cgsim.models.covisibility import symmetric_covisibility_matrix
     from server.overlap import read_overlaps, stamp_key
-
-    import json
 
     run_dir = Path(run_dir)
     path = run_dir / "overlaps.csv"
