@@ -6,6 +6,7 @@
 - :mod:`cgsim.eval.depth`: ``depth_l1``, ``abs_rel``, ``delta_accuracy``, ``rmse``, ``depth_metrics``
 - :mod:`cgsim.eval.mapping`: ``map_metrics`` (accuracy / completion / completion ratio)
 - :mod:`cgsim.eval.imu_scale`: ``imu_scale_check`` (the trajectory's metric scale as the IMU sees it, no ground truth)
+- :mod:`cgsim.eval.scale_observability`: ``imu_scale_crlb``, ``depth_scale_std`` (how well any estimator could know a run's metric scale, from ground truth and the sensor models)
 - :mod:`cgsim.eval.plots`: report figures (PNG)
 - :mod:`cgsim.eval.score`: ``score_trajectory_file`` (a TUM file against a dataset's ground truth, ``cgsim eval --trajectory``), ``score_slam_output``
 
@@ -32,6 +33,8 @@ _EXPORTS = {
     "mapping": ("MapMetrics", "filter_by_opacity", "map_metrics", "sample_mesh_surface"),
     "lpips": ("LpipsResult", "LpipsWeightsError", "compute_lpips", "lpips_available", "lpips_unavailable_reason"),
     "imu_scale": ("ImuScaleResult", "imu_scale_check", "camera_stamps_to_imu_clock"),
+    "scale_observability": ("ScaleBound", "ate_per_scale_error", "depth_scale_std", "gravity_aligned_axes",
+                            "imu_scale_crlb", "scale_error_ate"),
     "plots": ("image_grid", "plot_bandwidth", "plot_errors_over_time", "plot_trajectories_topview"),
     "score": ("read_estimate", "score_trajectory", "score_trajectory_file", "is_slam_output", "score_slam_output"),
 }
