@@ -35,7 +35,10 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True, slots=True)
 class TrackingConfig:
-    """Frame-to-model pose tracking against the fixed Gaussian map (paper sec. 3.2.1)."""
+    """Pose tracking against the fixed Gaussian map (paper sec. 3.2.1). Default: Gauss-Newton
+    direct alignment to the last keyframe (its image and scale-aligned depth, the map rendered on
+    turns); the paper's frame-to-model alignment to the rendered map is ``gn_template="render"``
+    (``agents/configs/paper.yaml``), its Adam optimiser ``method="adam"``."""
 
     method: str = "gauss_newton"
     """``"gauss_newton"`` (ours: render RGB-D once per level, direct photometric alignment with
@@ -82,14 +85,17 @@ class TrackingConfig:
     template of every pyramid level (render-once direct alignment: the rendered pixels are
     warped analytically with their rendered depth, no re-render per iteration); each further
     render re-linearises at the current estimate and refines on the finest level only."""
-    gn_template: str = "render"
-    """Gauss-Newton: what the frame is aligned to (ours). ``"render"``: the map rendered at the
-    motion prior (frame-to-model, the paper's tracking against the map). ``"keyframe"``: the last
-    keyframe's own image with the map's depth rendered at the keyframe's pose (frame-to-keyframe
-    direct alignment, as in LSD-SLAM / DSO): the photometric template is an observed image, so
-    how far the map's colours have converged cannot pull the pose, and no render per frame is
-    needed (docs/slam.md "Session 8")."""
-    gn_keyframe_depth: str = "planar"
+    gn_template: str = "keyframe"
+    """Gauss-Newton: what the frame is aligned to (ours). ``"keyframe"`` (default since session
+    14): the last keyframe's own image with a depth at the keyframe's pose
+    (``gn_keyframe_depth``; frame-to-keyframe direct alignment, as in LSD-SLAM / DSO), falling
+    back to the rendered map on turns (``min_keyframe_template_overlap``): the photometric
+    template is an observed image, so how far the map's colours have converged cannot pull the
+    pose, and no render per frame is needed (docs/slam.md "Session 8", "Session 14").
+    ``"render"``: the map rendered at the motion prior (frame-to-model, the paper's tracking
+    against the map; ``agents/configs/paper.yaml``). With oracle depth the render template
+    shortens the steps on hall fast-straight (8.8 cm ATE against 2.2 cm)."""
+    gn_keyframe_depth: str = "estimate"
     """``gn_template="keyframe"``: the template's depth (ours). ``"planar"``: the map's planar
     rendered depth at the keyframe (unbiased on slanted surfaces; numba backend, else the
     expected depth); ``"expected"``: the map's expected depth, biased short on slanted surfaces,
@@ -218,28 +224,30 @@ class TrackingConfig:
     max_prior_deviation_m: float = 0.5
     """If the tracked pose moves further than this from the motion prior, keep the prior (ours)."""
 
-    gn_prior_sigma_translation_m: float = 0.1
+    gn_prior_sigma_translation_m: float = 0.03
     """Gauss-Newton: expected per-frame accuracy [m] of the IMU motion prior's translation. The
     prior enters the normal equations as a pose term ``e^T W e``, ``e = log(T_cw T_cw_prior^-1)``,
     W = diag(1/sigma_t^2, 1/sigma_r^2) scaled by the photometric noise variance (the Huber-weighted
     mean squared residual) and ``gn_prior_pixel_correlation``. It regularises the weakly
     constrained directions (translation/rotation ambiguity in low-texture and near-field views) and
     keeps a failing alignment near the prediction. 0 disables the term (ours; only applied with the
-    IMU prior, see ``SlamAgent``)."""
+    IMU prior, see ``SlamAgent``). 0.03 since session 14 (the keyframe tracker's value, session 11:
+    lower mean ATE on all four target cases than 0.1; the paper config keeps 0.1)."""
 
     gn_prior_sigma_rotation_rad: float = 0.005
     """Gauss-Newton: expected per-frame accuracy [rad] of the IMU (gyro) rotation prior (ours)."""
 
-    gn_motion_prior_sigma_translation_m: float = 0.0
+    gn_motion_prior_sigma_translation_m: float = 0.03
     """Gauss-Newton: the same pose term for a prior that is *not* inertial: constant velocity, or
     an IMU without a gyroscope (a real TUM folder). Its expected per-frame accuracy [m]: a
     walking hand's velocity changes by a few cm/s to tens of cm/s within one 0.1 s frame. The
     term keeps a keyframe-template alignment from sliding along a weakly constrained direction
     (forward, towards far walls), an error the constant-velocity prediction would then repeat
-    at every later frame. 0 (default) disables it: the paper's constant-velocity ablation
-    has no such term (ours; docs/slam.md "Session 11")."""
+    at every later frame; without it the keyframe tracker failed by metres with constant
+    velocity. 0 disables it, as in the paper's constant-velocity ablation
+    (``agents/configs/paper.yaml``; ours; docs/slam.md "Session 11")."""
 
-    gn_motion_prior_sigma_rotation_rad: float = 0.0
+    gn_motion_prior_sigma_rotation_rad: float = 0.02
     """Gauss-Newton: the motion-model prior term's expected rotation accuracy [rad] per frame
     (``gn_motion_prior_sigma_translation_m``; both must be > 0 to enable it)."""
 
@@ -390,15 +398,16 @@ class MappingConfig:
     (coarse-to-fine) (ours)."""
     coarse_min_width: int = 64
     """No coarse steps when the coarse image would be narrower than this [px] (ours)."""
-    planar_depth: bool = False
+    planar_depth: bool = True
     """Render the map's *planar* depth (``render(..., depth_mode="planar")``, see
     ``tracking.gn_planar_depth``) wherever the mapper and the keyframe selection read rendered
     depth without a gradient: the depth-scale alignment of a new keyframe, the seeding test
     "is the keyframe's depth in front of the map", the rendered-depth bias and the keyframe
     covisibility. The expected depth is biased short on slanted surfaces, so the alignment
-    scaled new keyframes down towards it (ours; numba backend only). Not measured together with
-    ``lambda_depth_metric`` > 0: that term fits the *expected* depth to keyframe depths that this
-    option aligns to the planar depth, and the two differ by 3-8 % on slanted surfaces."""
+    scaled new keyframes down towards it (ours; numba backend only; on by default since session
+    14, with the keyframe tracker it belongs to). ``lambda_depth_metric`` fits the *expected*
+    depth to keyframe depths that this option aligns to the planar depth (the two differ by
+    3-8 % on slanted surfaces); the pair is what sessions 8-14 measured as the keyframe preset."""
 
     align_depth_scale: bool = True
     """Scale each new keyframe's depth estimate by the median ratio rendered/estimated depth over
@@ -417,7 +426,7 @@ class MappingConfig:
     depth estimate unscaled instead of being clamped (ours): a disagreement that large (3 sigma of
     the simulated model's 5 % scale error) means the map or the tracked pose is wrong there.
     Off: with a 0.15 limit it made hall slow-straight 17.9 cm (4.1 cm off) and fast 146 cm."""
-    align_gain: float = 0.5
+    align_gain: float = 1.0
     """Fraction (in log scale) of the alignment factor applied (ours; 1 = full alignment to the map,
     < 1 pulls the map scale back towards the depth model's metric average). Full alignment chains
     the tracker's short-step bias into the map (on hall fast-straight every keyframe after the
@@ -426,8 +435,11 @@ class MappingConfig:
     average. Hall datasets with the walls in range (docs/datasets.md), simulated depth, 1.0 vs
     0.5: fast 38.5 / 28.8 vs 21.7 / 10.2 cm (two depth seeds), square 34.6 / 29.2 vs 26.7 / 11.5,
     slow 5.4 / 6.7 vs 5.9 / 3.7, office 1.4 / 1.5 vs 1.7 / 1.1, apartment tour 29.1 vs 16.7 (seed 1).
-    Before the far walls were stored, 0.7 had measured worse (hall fast 143 vs 84 cm)."""
-    scale_anchor: bool = False
+    Before the far walls were stored, 0.7 had measured worse (hall fast 143 vs 84 cm). Those
+    numbers are the render tracker's (``agents/configs/paper.yaml`` keeps 0.5). With the keyframe
+    tracker and ``scale_anchor`` (the default since session 14) new keyframes take the map's
+    scale in full and the anchor holds the map to the model's median: 1.0."""
+    scale_anchor: bool = True
     """Depth-model scale anchor (ours, beyond the paper): every keyframe's depth alignment
     (``align_depth_scale``, which it needs) measures the map's scale against the depth model's,
     log(median(D_render / D_estimate) / render bias), kept when within ``align_max_correction``;
@@ -438,10 +450,11 @@ class MappingConfig:
     (``SlamAgent._apply_scale_correction``). Without it
     the map keeps its first keyframes' scale error (chained by ``align_gain``). Needs a tracker
     that does not itself shorten or stretch the steps (``tracking.gn_template="keyframe"``;
-    docs/slam.md "Session 8")."""
+    docs/slam.md "Session 8"). On by default since session 14; it then reaches the depth
+    model's information bound on the hall (docs/slam.md "Session 14")."""
     scale_anchor_min_keyframes: int = 5
     """Scale anchor: keyframe alignments needed before the first correction (ours)."""
-    scale_anchor_statistic: str = "mean"
+    scale_anchor_statistic: str = "median"
     """Scale anchor: ``"mean"`` or ``"median"`` of the keyframes' log-scale ratios (ours; the
     median discounts single keyframes whose estimate is far off, e.g. +14 % at one keyframe of
     hall fast-straight, depth seed 2)."""

@@ -1,10 +1,10 @@
-# Real-time agent: the session-8 frame-to-keyframe tracker and depth-model scale anchor
-# (keyframe_tracking.yaml), with mapping in its own thread that a new keyframe preempts
+# Real-time agent: the default frame-to-keyframe tracker and depth-model scale anchor
+# (session 8; the default since session 14, spelled out below), with mapping in its own thread that a new keyframe preempts
 # (docs/slam.md "Session 9").
 #   cgsim slam --dataset DIR --out OUT --config agents/configs/realtime.yaml [--stream-rate 1]
 # The tracker aligns to the last keyframe's image, so it does not wait for the map: on the
 # 2-core machine the whole agent runs at 9.9-22 frames/s on the hall and office cases (the
-# synchronous default: 3.3-4.8 per CPU second on hall fast and square), and mapping takes as many steps per keyframe as the keyframe rate
+# synchronous paper config: 3.3-4.8 per CPU second on hall fast and square), and mapping takes as many steps per keyframe as the keyframe rate
 # leaves (2-3 on hall fast/square, 10 when synchronous) with about the same ATE.
 # Live at 10 Hz (--stream-rate 1) a keyframe frame no longer waits for its own insertion: median
 # latency 56-76 ms on hall fast, 59-71 on square in 9 of 10 runs (session 10; 78-121 / 88-107 without).
@@ -13,7 +13,7 @@ tracking:
   gn_template: keyframe          # align to the last keyframe's image, not to the map rendered at the prior
   gn_keyframe_depth: estimate    # with the keyframe's own (scale-aligned) depth estimate
   min_keyframe_template_overlap: 0.7
-  gn_prior_sigma_translation_m: 0.03          # the IMU prediction holds the pose tighter (default 0.1; session 11)
+  gn_prior_sigma_translation_m: 0.03          # the IMU prediction holds the pose tighter (paper config 0.1; session 11)
   gn_motion_prior_sigma_translation_m: 0.03   # without a gyro (constant velocity, a real TUM folder) a pose
   gn_motion_prior_sigma_rotation_rad: 0.02    # term too: the tracker failed by metres without it (session 11)
 mapping:

@@ -63,7 +63,7 @@ def test_low_alpha_depth_removes_the_front_bias_on_a_slanted_plane():
     z = _plane_depth(FLOOR_N, 1.5)
     rgb = (np.random.default_rng(1).random((INTR.height, INTR.width, 3)) * 255).astype(np.uint8)
     for flat in (0.0, 0.2):
-        m = Mapper(MappingConfig(iterations_per_keyframe=0, init_flat_ratio=flat), INTR)
+        m = Mapper(MappingConfig(iterations_per_keyframe=0, init_flat_ratio=flat, planar_depth=False), INTR)
         m.add_keyframe(Keyframe(0, 0.0, np.eye(4), rgb, z))
         out = m.render(np.eye(4))
         d = out.depth.numpy()
@@ -75,7 +75,7 @@ def test_low_alpha_depth_removes_the_front_bias_on_a_slanted_plane():
         assert abs(fixed - 1.0) < 0.005, fixed
     # a fronto-parallel plane is exact either way
     zf = np.full((INTR.height, INTR.width), 2.0, np.float32)
-    m = Mapper(MappingConfig(iterations_per_keyframe=0), INTR)
+    m = Mapper(MappingConfig(iterations_per_keyframe=0, planar_depth=False), INTR)
     m.add_keyframe(Keyframe(0, 0.0, np.eye(4), rgb, zf))
     out = m.render(np.eye(4))
     d2 = low_alpha_depth(m.gmap, np.eye(4), INTR, "auto", out.depth.numpy())

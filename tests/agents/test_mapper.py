@@ -93,7 +93,7 @@ def test_planar_depth_option_switches_the_mappers_depth_reads():
 
     g = _grazing_floor()
     T = np.eye(4)
-    m_e, m_p = Mapper(MappingConfig(), INTR, seed=0), Mapper(MappingConfig(planar_depth=True), INTR, seed=0)
+    m_e, m_p = Mapper(MappingConfig(planar_depth=False), INTR, seed=0), Mapper(MappingConfig(planar_depth=True), INTR, seed=0)
     m_e.gmap = m_p.gmap = g
     with torch.no_grad():
         ref = render(g, T, INTR.K, INTR.width, INTR.height, depth_mode="planar")
@@ -178,7 +178,8 @@ def test_scale_anchor_measures_the_maps_scale_against_the_depth_model_and_asks_t
     g = textured_room()
     kfs = _views(g, [np.eye(4), se3_exp(np.array([0.03, 0, 0.02, 0, -0.03, 0])),
                      se3_exp(np.array([0.05, 0, 0.03, 0, -0.05, 0]))])
-    cfg = MappingConfig(iterations_per_keyframe=0, scale_anchor=True, scale_anchor_min_keyframes=2)
+    cfg = MappingConfig(iterations_per_keyframe=0, scale_anchor=True, scale_anchor_min_keyframes=2,
+                        scale_anchor_statistic="mean")
     control = Mapper(cfg, INTR, seed=0)
     control.add_keyframe(_views(g, [np.eye(4)])[0])
     control.add_keyframe(_views(g, [kfs[1].T_world_cam])[0])   # exact depth: the map's own render bias
@@ -204,7 +205,12 @@ def test_scale_anchor_measures_the_maps_scale_against_the_depth_model_and_asks_t
                                 scale_anchor_gain=0.5), INTR, seed=0)
     half._scale_log = [np.log(1.1)]
     assert half.take_scale_anchor() == pytest.approx(1.1 ** -0.5, rel=1e-9)
-    assert Mapper(MappingConfig(), INTR, seed=0).take_scale_anchor() is None   # off by default
+    off = Mapper(MappingConfig(iterations_per_keyframe=0, scale_anchor=False), INTR, seed=0)
+    off._scale_log = [np.log(1.1)] * 6
+    assert off.take_scale_anchor() is None                   # switched off: a record asks nothing
+    med = Mapper(MappingConfig(iterations_per_keyframe=0, scale_anchor_min_keyframes=1), INTR, seed=0)
+    med._scale_log = [np.log(1.02), np.log(1.03), np.log(1.5)]   # the default: on, median
+    assert med.take_scale_anchor() == pytest.approx(1 / 1.03, rel=1e-9)
 
 
 def test_should_stop_ends_a_schedule_after_the_step_in_progress_and_keeps_its_ba():

@@ -277,8 +277,9 @@ def test_keyframe_template_recovers_the_pose_without_a_render(scene):
     et, er = _errors(res.T_world_cam, T_A)
     assert res.renders == 0
     assert et < 6e-3 and er < 0.15, (et, er)
-    # the default ("render") ignores a keyframe template and renders the map at the prior
-    ref = Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR).track(g, rgb, T0, keyframe=kt)
+    # the render template (the paper's) ignores a keyframe template and renders the map at the prior
+    ref = Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="render"), INTR).track(
+        g, rgb, T0, keyframe=kt)
     assert ref.renders == 1
     # the view's coverage (keyframe decision) is the keyframe pixels that land in the frame: close
     # to the rendered map's opaque fraction there, lower when the view moved forward (the
@@ -303,7 +304,7 @@ def test_keyframe_template_is_not_pulled_by_unconverged_map_colours(scene):
     et, er = _errors(trk.track(grey, rgb, T0, keyframe=kt).T_world_cam, T_A)
     assert et < 6e-3 and er < 0.15, (et, er)
     e0, _ = _errors(T0, T_A)
-    et_r, _ = _errors(Tracker(TrackingConfig(method="gauss_newton", downscale=1), INTR)
+    et_r, _ = _errors(Tracker(TrackingConfig(method="gauss_newton", downscale=1, gn_template="render"), INTR)
                       .track(grey, rgb, T0).T_world_cam, T_A)
     assert et_r > 0.5 * e0, (et_r, e0)
 
