@@ -87,6 +87,21 @@ def test_run_slam_writes_everything(dataset, tmp_path):
             np.testing.assert_allclose(saved["imu_scale"][k], v, rtol=1e-6, atol=1e-9, err_msg=k)
     assert "NaN" not in (out / "metrics.json").read_text()
     assert direct["windows"] == 1 and direct["frames"] == 8  # 0.7 s of frames: one 1 s window
+    # the scale-observability bound, recomputed from the dataset's ground truth and IMU noise
+    from cgsim.eval import depth_scale_std, imu_scale_crlb
+    from cgsim.models.depth import SimulatedDepthParams
+
+    sb = saved["scale_bound"]
+    nz = seq.imu_noise
+    imu = imu_scale_crlb(seq.timestamps[:8], seq.gt_poses[:8, :3, 3], accel_noise_density=nz.accel_noise_density,
+                         gyro_noise_density=nz.gyro_noise_density, accel_random_walk=nz.accel_random_walk)
+    p = SimulatedDepthParams()
+    assert sb["depth_calls"] == saved["depth_calls"] >= 2
+    assert sb["depth_std"] == pytest.approx(depth_scale_std(sb["depth_calls"], p.scale_sigma, p.scale_correlation))
+    assert sb["imu_along_std"] == pytest.approx(imu.along, rel=1e-9)
+    assert sb["fused_along_std"] <= min(sb["depth_std"], sb["imu_along_std"])
+    assert sb["sim3_scale_error"] == pytest.approx(abs(np.log(saved["sim3_scale"])), rel=1e-9)
+    assert sb["sigmas"] == pytest.approx(sb["sim3_scale_error"] / sb["fused_along_std"], rel=1e-9)
 
 
 def test_imu_scale_in_metrics_is_none_or_a_reason_when_it_cannot_be_had(dataset):
@@ -104,6 +119,26 @@ def test_imu_scale_in_metrics_is_none_or_a_reason_when_it_cannot_be_had(dataset)
     seq = load_sequence(dataset)
     err = _imu_scale(seq, t[:3], T[:3])  # too short for a window: said, not raised
     assert set(err) == {"error"} and "no window" in err["error"]
+
+
+def test_scale_bound_needs_ground_truth_on_every_frame_and_names_failures(dataset):
+    from types import SimpleNamespace
+
+    from agents.runner import _scale_bound
+
+    seq = load_sequence(dataset)
+    agent = SimpleNamespace(depth_model=None, depth_calls=0)   # a model without an error model
+    sb = _scale_bound(seq, agent, len(seq), 1.02)
+    assert sb["depth_std"] is None and sb["fused_along_std"] == sb["imu_along_std"] > 0
+    assert sb["sim3_scale_error"] == pytest.approx(np.log(1.02))
+    seq.gt_valid[3] = False                                    # a frame without ground truth
+    assert _scale_bound(seq, agent, len(seq), 1.02) is None
+    seq.gt_valid[3] = True
+    seq.timestamps = seq.timestamps[::-1].copy()               # broken stamps: a reason, not a crash
+    assert "error" in _scale_bound(seq, agent, len(seq), 1.02)
+    seq = load_sequence(dataset)
+    seq.imu = ImuSamples(seq.imu.t, seq.imu.accel, None)       # accelerometer only: no tilt model
+    assert _scale_bound(seq, agent, len(seq), 1.02) is None
 
 
 _RUN_IN_CHILD = """
