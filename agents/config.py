@@ -41,9 +41,11 @@ class TrackingConfig:
     (``agents/configs/paper.yaml``), its Adam optimiser ``method="adam"``."""
 
     method: str = "gauss_newton"
-    """``"gauss_newton"`` (ours: render RGB-D once per level, direct photometric alignment with
-    analytic Jacobians on an image pyramid) or ``"adam"`` (the paper: Adam on a pose twist
-    through the differentiable rasterizer)."""
+    """``"gauss_newton"`` (ours: direct photometric alignment with analytic Jacobians on an image
+    pyramid, to the template ``gn_template`` picks) or ``"adam"`` (the paper: Adam on a pose
+    twist through the differentiable rasterizer, always against the rendered map). Adam is
+    frame-to-model, so use it on top of ``agents/configs/paper.yaml``: the default's scale
+    anchor assumes a tracker that does not shorten the steps (``mapping.scale_anchor``)."""
 
     lambda_depth: float = 0.001
     """Weight of the Pearson depth term 1 - rho(D_est, D_render) (paper table: 0.001)."""

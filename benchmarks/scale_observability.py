@@ -14,8 +14,9 @@ For each case of benchmarks/slam.py (the same datasets, rendered into ``--cache`
   ``--seeds`` (the scale a depth-only estimator cannot beat on that seed).
 - IMU: the Cramér-Rao bound on the scale along the track, vertically and jointly
   (cgsim.eval.imu_scale_crlb) with the dataset's IMU noise, vision 3 mm per frame; once with the
-  tilt known from the gyro only, once with a visual tilt measurement of 0.1 deg per frame (white:
-  what a VIO with a rigid, gravity-aligned map could have).
+  tilt known from the gyro only (a bound only for estimators that take no rotation from vision),
+  once with a visual tilt measurement of 0.1 deg per frame, white (as informative as vision's
+  relative rotation at that accuracy: the bound of a tightly coupled VIO tracking that well).
 - Fused along-track bound (depth Monte Carlo with each IMU case) and the best pass rate it
   allows: P(|scale error| < allowed).
 

@@ -21,14 +21,25 @@ lateral, z up), with the trajectory's true positions as the linearisation point:
 - on the horizontal axes a tilt error of the integration frame turns gravity into a false
   acceleration ``g * dtheta``; dtheta is a random walk driven by the gyro's white noise
   (``gyro_noise_density``) with an unknown start, i.e. the gyro's angle random walk;
-- optionally vision measures the tilt too (``vision_tilt_sigma_rad``, white) and a depth model
-  gives a prior on the scale (``depth_prior_std``).
+- optionally vision measures the tilt too (``vision_tilt_sigma_rad``, white per frame) and a
+  depth model gives a prior on the scale (``depth_prior_std``).
 
-Every state but the scale is a nuisance; the bound is the scale's marginal variance. A bound
-holds for every unbiased estimator given this model: a real VIO also has correlated tracking
-errors, unknown gyro bias, time offsets and a map that is not rigid, so it does worse. It is
-the right tool to say "no estimator could": a run whose scale error is many times the bound has
-room to improve, one at the bound does not.
+Every state but the scale is a nuisance; the bound is the scale's marginal variance.
+
+Which estimators a bound covers. A visual-inertial estimator sees the camera's rotation as well
+as its position. Vision's *relative* rotation (frame k against frame 0) at sigma per frame
+informs the scale as much as an absolute tilt measurement at the same sigma, because the tilt's
+start is free anyway (measured on hall fast-straight: 0.576 % against 0.578 %). So:
+
+- with ``vision_tilt_sigma_rad`` set, the bound covers every unbiased estimator whose tracked
+  rotation is that good and white: a tightly coupled VIO at its best. Real tracking has
+  correlated errors, a gyro bias, time offsets and a map that is not rigid, so it does worse.
+  "No estimator could do better" is the safe reading; "an estimator will reach it" is not;
+- without it (the tilt from the gyro alone), the bound covers only estimators that take no tilt
+  from vision, such as a loosely coupled scale check. A VIO that uses vision's rotation can beat
+  it.
+
+A run whose scale error is many times the first bound has room to improve; a run at it does not.
 """
 
 from __future__ import annotations
@@ -41,6 +52,9 @@ __all__ = ["ScaleBound", "depth_scale_std", "gravity_aligned_axes", "imu_scale_c
            "ate_per_scale_error"]
 
 GRAVITY = 9.81
+MIN_FRAME_INTERVAL_S = 1e-3
+"""Frames closer than this are an error (``imu_scale_crlb``): an increment over microseconds
+carries weights of 1e15 and more, and no camera delivers frames that close."""
 _MIN_NOISE = 1e-5
 """Noise densities below this count as this: a practically perfect sensor. Exact zeros would make
 the information matrix singular, and weights beyond ~1e12 ill-conditioned."""
@@ -99,21 +113,22 @@ class ScaleBound:
         return asdict(self)
 
 
-def _axis_information(t: np.ndarray, x: np.ndarray, *, horizontal: bool, vision_sigma_m: float,
-                      accel_noise_density: float, accel_random_walk: float, gyro_noise_density: float,
-                      vision_tilt_sigma_rad: float | None, gravity: float) -> float:
-    """Fisher information of the scale along one axis, every other state marginalised.
+def _axis_design(t: np.ndarray, x: np.ndarray, *, horizontal: bool, vision_sigma_m: float,
+                 accel_noise_density: float, accel_random_walk: float, gyro_noise_density: float,
+                 vision_tilt_sigma_rad: float | None, gravity: float):
+    """The whitened measurement Jacobian A (sparse, rows = whitened residuals) of one axis.
 
-    State: [mu, p_0..p_n-1, v_0..v_n-1, b_0..b_n-1, (theta_0..theta_n-1 on a horizontal axis)],
-    all errors about the truth. Sparse (banded), so hour-long runs cost seconds."""
+    Columns: [mu, p_0..p_n-1, v_0..v_n-1, b_0..b_n-1, (theta_0..theta_n-1 on a horizontal axis)],
+    all errors about the truth. Rows, in order: vision (n); per interval j the two whitened
+    accelerometer increments (dv, dp), the bias step and, horizontally, the tilt step; then the
+    visual tilt (n, optional) and the tilt-start prior (horizontal)."""
     import scipy.sparse as sp
-    from scipy.sparse.linalg import splu
 
     n = len(t)
     h = np.diff(t)
     ip, iv, ib, ith = 1, 1 + n, 1 + 2 * n, 1 + 3 * n
     m = 1 + (4 if horizontal else 3) * n
-    rows, cols, vals = [], [], []     # whitened residual Jacobian A: J = A^T A
+    rows, cols, vals = [], [], []
     r = 0
 
     def put(cells, w: float) -> None:
@@ -127,11 +142,10 @@ def _axis_information(t: np.ndarray, x: np.ndarray, *, horizontal: bool, vision_
     wv = 1.0 / vision_sigma_m
     for k in range(n):                 # vision sees mu * x_k + dp_k
         put(((0, x[k]), (ip + k, 1.0)), wv)
-    k = np.arange(n - 1)
-    # accelerometer increments over [t_k, t_k+1]: dv and dp with the white-noise covariance
+    # accelerometer increments over [t_j, t_j+1]: dv and dp with the white-noise covariance
     # q [[h, h^2/2], [h^2/2, h^3/3]], whitened by its Cholesky factor (lower L: L^-1 r)
     q = max(accel_noise_density, _MIN_NOISE) ** 2
-    for j in k:
+    for j in range(n - 1):
         hj = float(h[j])
         L = np.linalg.cholesky(q * np.array([[hj, hj * hj / 2.0], [hj * hj / 2.0, hj ** 3 / 3.0]]))
         Li = np.linalg.inv(L)
@@ -154,12 +168,35 @@ def _axis_information(t: np.ndarray, x: np.ndarray, *, horizontal: bool, vision_
         # acceleration; a wide prior (1 rad) on the tilt's start removes that null space without
         # informing the scale (the bias start stays free)
         put(((ith, 1.0),), 1.0)
-    A = sp.csc_matrix((vals, (rows, cols)), shape=(r, m))
-    J = (A.T @ A).tocsc()
-    Jxx = J[1:, 1:].tocsc()
-    Jxm = J[1:, 0].toarray().ravel()
-    sol = splu(Jxx).solve(Jxm)
-    return float(max(J[0, 0] - Jxm @ sol, 0.0))
+    return sp.csc_matrix((vals, (rows, cols)), shape=(r, m))
+
+
+_UNOBSERVABLE = 1e-10
+"""Scale information below this fraction of vision's alone (|a_mu|^2) counts as none: what is
+left is rounding (a constant-velocity line gives ~1e-13)."""
+
+
+def _axis_information(t: np.ndarray, x: np.ndarray, **kw) -> float:
+    """Fisher information of the scale along one axis, every other state marginalised:
+    |a_mu - A_r (A_r^T A_r)^-1 A_r^T a_mu|^2, the part of the scale's column no nuisance
+    explains. Solved as the augmented least-squares system [[I, A_r], [A_r^T, 0]] on the
+    column-equilibrated A, not through the normal equations: those square the condition number
+    and cancel catastrophically (a constant-velocity minute at 30 Hz came out 35 % instead of
+    unobservable). Sparse, so hour-long runs cost seconds."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
+
+    A = _axis_design(t, x, **kw)
+    a0 = A[:, 0].toarray().ravel()
+    Ar = A[:, 1:]
+    norms = np.sqrt(np.asarray(Ar.multiply(Ar).sum(axis=0))).ravel()
+    Ar = (Ar @ sp.diags(1.0 / np.where(norms > 0, norms, 1.0))).tocsc()
+    r, m = Ar.shape
+    K = sp.bmat([[sp.identity(r, format="csc"), Ar], [Ar.T, None]], format="csc")
+    sol = splu(K).solve(np.concatenate([a0, np.zeros(m)]))
+    res = sol[:r]
+    info = float(res @ res)
+    return info if info > _UNOBSERVABLE * float(a0 @ a0) else 0.0
 
 
 def imu_scale_crlb(t: np.ndarray, positions: np.ndarray, *, accel_noise_density: float,
@@ -182,6 +219,9 @@ def imu_scale_crlb(t: np.ndarray, positions: np.ndarray, *, accel_noise_density:
         raise ValueError(f"imu_scale_crlb: need t [N>=3] and positions [N, 3], got {t.shape} and {p.shape}")
     if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p)) and np.all(np.diff(t) > 0)):
         raise ValueError("imu_scale_crlb: t must strictly increase and everything must be finite")
+    if np.min(np.diff(t)) < MIN_FRAME_INTERVAL_S:
+        raise ValueError(f"imu_scale_crlb: frames {np.min(np.diff(t)) * 1e3:.3g} ms apart (below "
+                         f"{MIN_FRAME_INTERVAL_S * 1e3:g} ms): merge or drop them, the model's weights would overflow")
     for name, v in (("accel_noise_density", accel_noise_density), ("gyro_noise_density", gyro_noise_density),
                     ("accel_random_walk", accel_random_walk)):
         if not (np.isfinite(v) and v >= 0.0):

@@ -4,7 +4,10 @@
 
 Families (``ABLATIONS``; extend with :func:`register_ablation`):
 
-- ``imu``: IMU pre-integration vs constant-velocity motion prior (paper Table 5 style).
+- ``imu``: IMU pre-integration vs constant-velocity motion prior (paper Table 5 style; with the
+  default tracker the constant-velocity prediction keeps its own pose term,
+  ``tracking.gn_motion_prior_sigma_*``, which the paper's ablation has not: put
+  agents/configs/paper.yaml's values under the mission's ``slam:`` for the paper's setting).
 - ``dynamic-kf``: dynamic keyframing on vs off.
 - ``packet-loss``: 0 / 10 / 30 / 50 % i.i.d. loss on every link.
 - ``depth-model``: simulated (noisy, labelled) vs oracle (ground-truth) depth.

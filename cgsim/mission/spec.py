@@ -184,7 +184,9 @@ class MissionSpec:
     models: ModelsSpec = field(default_factory=ModelsSpec)
     collab: CollabSpec = field(default_factory=CollabSpec)
     slam: dict = field(default_factory=dict)
-    """SlamConfig overrides (agents/config.py; defaults are the paper's parameter table)."""
+    """SlamConfig overrides (agents/config.py: the paper's parameter table where the paper gives
+    a value, the keyframe tracker with the depth scale anchor since session 14; the paper's
+    frame-to-model tracking is agents/configs/paper.yaml's values)."""
     align: dict = field(default_factory=dict)
     """server AlignConfig overrides (server/align_config.py)."""
     output: str | None = None

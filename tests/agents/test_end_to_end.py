@@ -93,13 +93,18 @@ def test_run_slam_writes_everything(dataset, tmp_path):
 
     sb = saved["scale_bound"]
     nz = seq.imu_noise
-    imu = imu_scale_crlb(seq.timestamps[:8], seq.gt_poses[:8, :3, 3], accel_noise_density=nz.accel_noise_density,
-                         gyro_noise_density=nz.gyro_noise_density, accel_random_walk=nz.accel_random_walk)
+    kw = dict(accel_noise_density=nz.accel_noise_density, gyro_noise_density=nz.gyro_noise_density,
+              accel_random_walk=nz.accel_random_walk)
+    imu = imu_scale_crlb(seq.timestamps[:8], seq.gt_poses[:8, :3, 3], vision_tilt_sigma_rad=np.radians(0.1), **kw)
+    gyro = imu_scale_crlb(seq.timestamps[:8], seq.gt_poses[:8, :3, 3], **kw)
     p = SimulatedDepthParams()
     assert sb["depth_calls"] == saved["depth_calls"] >= 2
     assert sb["depth_std"] == pytest.approx(depth_scale_std(sb["depth_calls"], p.scale_sigma, p.scale_correlation))
     assert sb["imu_along_std"] == pytest.approx(imu.along, rel=1e-9)
+    assert sb["imu_along_std_gyro_tilt"] == pytest.approx(gyro.along, rel=1e-9)
+    assert sb["imu_along_std"] <= sb["imu_along_std_gyro_tilt"] * (1 + 1e-6)   # vision's rotation only helps
     assert sb["fused_along_std"] <= min(sb["depth_std"], sb["imu_along_std"])
+    assert sb["fused_along_std"] <= sb["fused_along_std_gyro_tilt"] * (1 + 1e-6)
     assert sb["sim3_scale_error"] == pytest.approx(abs(np.log(saved["sim3_scale"])), rel=1e-9)
     assert sb["sigmas"] == pytest.approx(sb["sim3_scale_error"] / sb["fused_along_std"], rel=1e-9)
 
@@ -130,6 +135,7 @@ def test_scale_bound_needs_ground_truth_on_every_frame_and_names_failures(datase
     agent = SimpleNamespace(depth_model=None, depth_calls=0)   # a model without an error model
     sb = _scale_bound(seq, agent, len(seq), 1.02)
     assert sb["depth_std"] is None and sb["fused_along_std"] == sb["imu_along_std"] > 0
+    assert sb["depth_sigmas"] is None
     assert sb["sim3_scale_error"] == pytest.approx(np.log(1.02))
     seq.gt_valid[3] = False                                    # a frame without ground truth
     assert _scale_bound(seq, agent, len(seq), 1.02) is None

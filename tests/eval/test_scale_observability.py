@@ -101,3 +101,75 @@ def test_bad_input_is_named():
     T = np.tile(np.eye(4), (3, 1, 1))
     with pytest.raises(ValueError, match="scale"):
         scale_error_ate(T, -1.0)
+
+
+def _reference_information(t, x, *, horizontal, sigma_v, q_a, q_b, q_g, g=9.81, sigma_tilt=None):
+    """The same bound by another route: generalised least squares on the vision measurements
+    with the *continuous-time* error process the IMU leaves (state p, v, b, theta; v' = b + g
+    theta + w_a, b' = w_b, theta' = w_g), its covariance propagated exactly (Van Loan), and the
+    free start state projected out. The code under test instead keeps piecewise-constant bias
+    and tilt per frame interval in information form; they agree to 0.5 % at 10 Hz, 1.5 % at 2 Hz."""
+    from scipy.linalg import expm
+
+    F = np.zeros((4, 4))
+    F[0, 1], F[1, 2], F[1, 3] = 1.0, 1.0, g if horizontal else 0.0
+    Qc = np.diag([0.0, q_a ** 2, q_b ** 2, q_g ** 2 if horizontal else 0.0])
+    n = len(t)
+    Phis, Qds = [], []
+    for h in np.diff(t):
+        M = expm(np.block([[-F, Qc], [np.zeros((4, 4)), F.T]]) * h)
+        Phi = M[4:, 4:].T
+        Phis.append(Phi)
+        Qds.append(Phi @ M[:4, 4:])
+    P = [np.zeros((4, 4))]
+    for Phi, Qd in zip(Phis, Qds):
+        P.append(Phi @ P[-1] @ Phi.T + Qd)
+    # covariance of the measured components: position at every frame (+ tilt with a visual tilt)
+    comps = [0] + ([3] if sigma_tilt is not None else [])
+    C = np.zeros((n * len(comps), n * len(comps)))
+    for k in range(n):
+        T = np.eye(4)
+        for l in range(k, n):
+            cross = T @ P[k]                        # Cov(s_l, s_k)
+            for a, ca in enumerate(comps):
+                for b, cb in enumerate(comps):
+                    C[a * n + l, b * n + k] = C[b * n + k, a * n + l] = cross[ca, cb]
+            if l < n - 1:
+                T = Phis[l] @ T
+    R = np.diag([sigma_v ** 2] * n + ([sigma_tilt ** 2] * n if sigma_tilt is not None else []))
+    W = np.linalg.inv(C + R)
+    xm = np.concatenate([x, np.zeros(n)]) if sigma_tilt is not None else x
+    # free start: p0, v0, b0 (theta0's effect on position is b0's times g; it is free too)
+    tt = t - t[0]
+    cols = [np.ones(n), tt, 0.5 * tt ** 2]
+    B = np.stack([np.concatenate([c, np.zeros(n)]) if sigma_tilt is not None else c for c in cols], axis=1)
+    if sigma_tilt is not None:                      # theta0 shifts every tilt measurement and bends position
+        B = np.column_stack([B, np.concatenate([0.5 * g * tt ** 2, np.ones(n)])])
+    WB = W @ B
+    return float(xm @ W @ xm - (xm @ WB) @ np.linalg.solve(B.T @ WB, WB.T @ xm))
+
+
+@pytest.mark.parametrize("noise", [
+    dict(q_a=0.05, q_b=1e-5, q_g=1e-5),      # accelerometer white noise dominates
+    dict(q_a=1e-4, q_b=0.02, q_g=1e-5),      # its bias random walk dominates
+    dict(q_a=2.5e-3, q_b=4e-4, q_g=1.7e-3),  # the phone defaults: the gyro's tilt drift dominates
+])
+@pytest.mark.parametrize("tilt", [None, 2e-3])
+@pytest.mark.parametrize("dt", [0.1, 0.5])
+def test_bound_matches_a_continuous_time_reference(noise, tilt, dt):
+    """Each noise term's model (covariance, coupling, random-walk step) against an independent
+    continuous-time computation, in the regime where that term decides the bound; at 2 Hz too,
+    where the position increment's couplings (h^2 / 2) weigh as much as the velocity's."""
+    from cgsim.eval.scale_observability import _axis_information
+
+    t = np.arange(int(round(4.0 / dt))) * dt
+    s = np.clip(t - 0.8, 0.0, 1.5)
+    along = 0.5 * s ** 2 + 1.5 * np.clip(t - 2.3, 0.0, None) + 0.02 * np.sin(2 * np.pi * 0.9 * t)
+    up = 0.015 * np.sin(2 * np.pi * 1.8 * t)
+    for x, horizontal in ((along, True), (up, False)):
+        got = _axis_information(t, x, horizontal=horizontal, vision_sigma_m=0.003,
+                                accel_noise_density=noise["q_a"], accel_random_walk=noise["q_b"],
+                                gyro_noise_density=noise["q_g"], vision_tilt_sigma_rad=tilt, gravity=9.81)
+        ref = _reference_information(t, x, horizontal=horizontal, sigma_v=0.003, sigma_tilt=tilt if horizontal else None,
+                                     **noise)
+        assert got == pytest.approx(ref, rel=0.02), (horizontal, got, ref)
