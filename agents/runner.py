@@ -105,40 +105,26 @@ def _scale_bound(seq, agent: SlamAgent, n: int, sim3_scale: float) -> dict | Non
     """How well the run's metric scale could be known at all (cgsim.eval.scale_observability),
     from the ground truth of its first ``n`` frames: the depth model's run-mean (``simulated``
     only: its scale_sigma / scale_correlation over this run's depth calls), the IMU's Cramér-Rao
-    bound for a VIO with a 0.1 deg tracked rotation and with the tilt from the gyro alone, fused, the ATE one per cent of scale costs, and
-    how many of those sigmas the run's Sim(3) scale is off. None without ground truth on every
+    bound for a VIO with a 0.1 deg tracked rotation and with the tilt from the gyro alone, fused,
+    the ATE one per cent of scale costs, and how many sigmas the run's Sim(3) scale is off
+    (cgsim.eval.scale_observability.run_scale_bound). None without ground truth on every
     frame, or without a gyroscope or a known IMU noise; errors become a reason."""
-    from cgsim.eval.scale_observability import ate_per_scale_error, depth_scale_std, imu_scale_crlb
+    from cgsim.eval.scale_observability import run_scale_bound
 
     valid = np.asarray(seq.gt_valid[:n], dtype=bool)
     if n < 3 or not valid.all() or seq.imu.gyro is None or not getattr(seq, "imu_noise_known", True):
         return None
     try:
-        t = np.asarray(seq.timestamps[:n], dtype=np.float64)
-        T = np.asarray(seq.gt_poses[:n], dtype=np.float64)
         nz = seq.imu_noise
-        kw = dict(accel_noise_density=nz.accel_noise_density, gyro_noise_density=nz.gyro_noise_density,
-                  accel_random_walk=nz.accel_random_walk)
-        gyro = imu_scale_crlb(t, T[:, :3, 3], **kw)
-        vio = imu_scale_crlb(t, T[:, :3, 3], vision_tilt_sigma_rad=float(np.radians(0.1)), **kw)
         params = getattr(agent.depth_model, "params", None)
-        calls = int(getattr(agent, "depth_calls", 0) or 0)
-        depth = (depth_scale_std(calls, float(params.scale_sigma), float(params.scale_correlation))
-                 if params is not None and hasattr(params, "scale_sigma") and calls > 0 else None)
-        def fuse(imu_std: float) -> float:
-            return imu_std if depth is None else float(1.0 / np.sqrt(1.0 / depth ** 2 + 1.0 / imu_std ** 2))
-
-        fused = fuse(vio.along)
-        err = abs(float(np.log(sim3_scale))) if np.isfinite(sim3_scale) and sim3_scale > 0 else float("nan")
-        return {"depth_std": depth, "depth_calls": calls, "imu_along_std": vio.along,
-                "imu_along_std_gyro_tilt": gyro.along, "imu_vertical_std": gyro.vertical,
-                "fused_along_std": fused, "fused_along_std_gyro_tilt": fuse(gyro.along),
-                "ate_per_1pct_scale_m": ate_per_scale_error(T) * 0.01,
-                "sim3_scale_error": err, "sigmas": err / fused if fused > 0 else float("nan"),
-                "depth_sigmas": err / depth if depth else None,
-                "note": "bounds (docs/metrics.md, 'Scale observability'): imu_along_std for a VIO whose "
-                        "tracked rotation is good to 0.1 deg per frame, *_gyro_tilt with the tilt from the gyro "
-                        "alone; vision 3 mm; depth_std only for the simulated depth model"}
+        sigma = float(params.scale_sigma) if params is not None and hasattr(params, "scale_sigma") else None
+        rho = float(params.scale_correlation) if sigma is not None else 0.0
+        return run_scale_bound(np.asarray(seq.timestamps[:n], dtype=np.float64), np.asarray(seq.gt_poses[:n]),
+                               accel_noise_density=nz.accel_noise_density, gyro_noise_density=nz.gyro_noise_density,
+                               accel_random_walk=nz.accel_random_walk, depth_sigma=sigma, depth_rho=rho,
+                               depth_calls=int(getattr(agent, "depth_calls", 0) or 0), sim3_scale=sim3_scale,
+                               imu_used=agent.cfg.motion_prior.kind == "imu",
+                               depth_exact=getattr(agent.depth_model, "name", None) == "oracle")
     except Exception as e:  # never lose the run's metrics
         return {"error": f"{type(e).__name__}: {e}"}
 
@@ -283,7 +269,7 @@ def _stream_stats(latency: list[float], t: np.ndarray, rate: float) -> dict:
 
 
 def run_slam(dataset_dir: str | Path, out_dir: str | Path, config: SlamConfig | None = None,
-             depth_model: str | None = "simulated", motion_prior: str | None = "imu", progress: bool = True,
+             depth_model: str | None = None, motion_prior: str | None = None, progress: bool = True,
              max_frames: int | None = None, record: bool = True, stream_rate: float | None = None) -> dict:
     """Run :class:`SlamAgent` over ``dataset_dir`` and write the outputs (module docstring) to ``out_dir``.
 

@@ -1,13 +1,14 @@
 # Real-time agent: the default frame-to-keyframe tracker and depth-model scale anchor
-# (session 8; the default since session 14, spelled out below), with mapping in its own thread that a new keyframe preempts
-# (docs/slam.md "Session 9").
+# (session 8; the default since session 14, spelled out below), with mapping in its own thread
+# that a new keyframe preempts (docs/slam.md "Session 9").
 #   cgsim slam --dataset DIR --out OUT --config agents/configs/realtime.yaml [--stream-rate 1]
-# The tracker aligns to the last keyframe's image, so it does not wait for the map: on the
-# 2-core machine the whole agent runs at 9.9-22 frames/s on the hall and office cases (the
-# synchronous paper config: 3.3-4.8 per CPU second on hall fast and square), and mapping takes as many steps per keyframe as the keyframe rate
-# leaves (2-3 on hall fast/square, 10 when synchronous) with about the same ATE.
-# Live at 10 Hz (--stream-rate 1) a keyframe frame no longer waits for its own insertion: median
-# latency 56-76 ms on hall fast, 59-71 on square in 9 of 10 runs (session 10; 78-121 / 88-107 without).
+# The tracker aligns to the last keyframe's image, so it does not wait for the map, and mapping
+# takes as many steps per keyframe as the keyframe rate leaves (2-3 on hall fast/square, 10 when
+# synchronous) with about the same ATE. On the 2-core machine type with AVX-512 (session 12,
+# depth seeds 0-4) the whole agent runs at 12.5-48.4 frames/s unpaced on the office and hall
+# cases (the synchronous default: 7.0-25.0); live at 10 Hz (--stream-rate 1) the median latency
+# is 10-53 ms, a keyframe frame not waiting for its own insertion (sessions 9-10 on a slower
+# machine type: 9.9-22 frames/s, 56-76 ms).
 # Not the default: a threaded run is not reproducible to the bit (it depends on timing).
 tracking:
   gn_template: keyframe          # align to the last keyframe's image, not to the map rendered at the prior

@@ -223,4 +223,12 @@ def format_scores(m: dict) -> str:
     else:
         lines.append(f"RPE ({step}, {rp['pairs']} pairs, unaligned estimate): translation RMSE "
                      f"{cm(rp['trans_rmse_m'])} cm, rotation RMSE {fmt(rp['rot_rmse_deg'])} deg")
+    sb = m.get("scale_bound")
+    if isinstance(sb, dict):
+        b, k = sb.get("bound"), sb.get("sigmas")
+        if isinstance(b, (int, float)) and b > 0:
+            far = f", the run is {k:.1f} sigmas off" if isinstance(k, (int, float)) else ""
+            lines.append(f"scale bound (metrics.json, docs/metrics.md): {100 * b:.2f} % ({sb.get('bound_applies')}){far}")
+        else:
+            lines.append(f"scale bound: {sb.get('bound_applies', 'not applicable')}")
     return "\n".join(lines)

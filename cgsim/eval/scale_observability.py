@@ -49,7 +49,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 __all__ = ["ScaleBound", "depth_scale_std", "gravity_aligned_axes", "imu_scale_crlb", "scale_error_ate",
-           "ate_per_scale_error"]
+           "ate_per_scale_error", "run_scale_bound"]
 
 GRAVITY = 9.81
 MIN_FRAME_INTERVAL_S = 1e-3
@@ -272,3 +272,60 @@ def scale_error_ate(T_ref: np.ndarray, scale: float) -> float:
 def ate_per_scale_error(T_ref: np.ndarray, rel: float = 0.01) -> float:
     """SE(3) ATE-RMSE [m] per unit relative scale error (metres per 100 %), measured at ``rel``."""
     return 0.5 * (scale_error_ate(T_ref, 1.0 + rel) + scale_error_ate(T_ref, 1.0 - rel)) / rel
+
+
+VIO_ROTATION_SIGMA_RAD = float(np.radians(0.1))
+"""The tracked rotation a good tightly coupled VIO reaches per frame (white): the rotation
+:func:`run_scale_bound` gives its VIO bound for."""
+
+
+def run_scale_bound(t: np.ndarray, T_ref: np.ndarray, *, accel_noise_density: float, gyro_noise_density: float,
+                    accel_random_walk: float = 0.0, depth_sigma: float | None = None, depth_rho: float = 0.0,
+                    depth_calls: int = 0, sim3_scale: float = float("nan"), imu_used: bool = True,
+                    depth_exact: bool = False) -> dict:
+    """The ``scale_bound`` entry of a run's metrics (docs/metrics.md, "Scale observability"): for
+    ground-truth poses ``T_ref`` [N, 4, 4] at ``t``, the depth model's run-mean std (when its
+    per-call log-scale ``depth_sigma`` / ``depth_rho`` are known, over ``depth_calls``), the IMU's
+    bound along the track for a VIO tracking rotation to 0.1 deg per frame and with the gyro's
+    tilt alone, the vertical one, both fused with depth, the ATE one per cent of scale costs, and
+    how many sigmas the run's ``sim3_scale`` is off. Raises ValueError on bad input.
+
+    ``sigmas`` is against the bound that applies to the run (``bound``): depth and the VIO bound
+    fused when the run used its IMU; the depth bound alone when it did not (``imu_used`` False:
+    a constant-velocity prior); none with exact depth (``depth_exact``: oracle, whose scale is
+    exact, so any error is the estimator's); the VIO bound alone when the depth model's error is
+    not known (a neural model). The IMU fields are always given."""
+    T_ref = np.asarray(T_ref, dtype=np.float64)
+    kw = dict(accel_noise_density=accel_noise_density, gyro_noise_density=gyro_noise_density,
+              accel_random_walk=accel_random_walk)
+    gyro = imu_scale_crlb(t, T_ref[:, :3, 3], **kw)
+    vio = imu_scale_crlb(t, T_ref[:, :3, 3], vision_tilt_sigma_rad=VIO_ROTATION_SIGMA_RAD, **kw)
+    calls = int(depth_calls or 0)
+    depth = (depth_scale_std(calls, float(depth_sigma), float(depth_rho))
+             if depth_sigma is not None and calls > 0 else None)
+
+    def fuse(imu_std: float) -> float:
+        return imu_std if depth is None else float(1.0 / np.sqrt(1.0 / depth ** 2 + 1.0 / imu_std ** 2))
+
+    if depth_exact:
+        depth = 0.0
+    fused = 0.0 if depth_exact else fuse(vio.along)
+    if depth_exact:
+        bound, applies = None, "none: exact depth (oracle) gives the scale exactly; any error is the estimator's"
+    elif not imu_used:
+        bound, applies = depth, "depth alone: the run did not use its IMU"
+    elif depth is None:
+        bound, applies = vio.along, "the VIO bound alone: the depth model's error is not known"
+    else:
+        bound, applies = fused, "depth and the VIO bound fused"
+    err = abs(float(np.log(sim3_scale))) if np.isfinite(sim3_scale) and sim3_scale > 0 else float("nan")
+    return {"depth_std": depth, "depth_calls": calls, "imu_along_std": vio.along,
+            "imu_along_std_gyro_tilt": gyro.along, "imu_vertical_std": gyro.vertical,
+            "fused_along_std": fused, "fused_along_std_gyro_tilt": 0.0 if depth_exact else fuse(gyro.along),
+            "ate_per_1pct_scale_m": ate_per_scale_error(T_ref) * 0.01,
+            "sim3_scale_error": err, "bound": bound, "bound_applies": applies,
+            "sigmas": err / bound if bound else None,
+            "depth_sigmas": err / depth if depth else None,
+            "note": "bounds (docs/metrics.md, 'Scale observability'): imu_along_std for a VIO whose "
+                    "tracked rotation is good to 0.1 deg per frame, *_gyro_tilt with the tilt from the gyro "
+                    "alone; vision 3 mm; depth_std only for the simulated depth model"}

@@ -164,4 +164,13 @@ def score_slam_output(folder: str | Path, dataset: str | Path | None = None, **k
     out = score_trajectory_file(d / "trajectory.txt", dataset=dataset, **kwargs)
     out["stored"] = {k: (v if isinstance(v, (int, float)) and math.isfinite(v) else None)
                      for k, v in ((k, m.get(k)) for k in STORED_KEYS)}
+    sb = m.get("scale_bound")
+    if isinstance(sb, dict) and "error" not in sb:
+        # the bound is the ground truth's and the sensors', so it stands; the run's distance from
+        # it follows the Sim(3) scale scored now (another --dataset moves it)
+        s = out.get("sim3_scale")
+        err = abs(math.log(s)) if isinstance(s, (int, float)) and math.isfinite(s) and s > 0 else None
+        b = sb.get("bound")
+        out["scale_bound"] = {**sb, "sim3_scale_error": err,
+                              "sigmas": err / b if err is not None and isinstance(b, (int, float)) and b > 0 else None}
     return out

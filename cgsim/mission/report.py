@@ -56,6 +56,19 @@ def _imu_scale_cell(r) -> str | None:
     return f"{s:.3f} ± {sd:.3f}" if isinstance(sd, (int, float)) and math.isfinite(sd) else f"{s:.3f}"
 
 
+def _scale_bound_cell(r) -> str | None:
+    """``scale_bound`` (cgsim.eval.scale_observability) as "bound, how many sigmas the run is
+    off": e.g. "0.57 %, 2.8σ". "error" when it failed, None ("-") when it could not be had."""
+    if not isinstance(r, dict):
+        return None
+    if "error" in r:
+        return "error"
+    b, k = r.get("bound", r.get("fused_along_std")), r.get("sigmas")
+    if not isinstance(b, (int, float)) or not math.isfinite(b) or b <= 0:
+        return "n/a"
+    return f"{100 * b:.2f} %, {k:.1f}σ" if isinstance(k, (int, float)) and math.isfinite(k) else f"{100 * b:.2f} %"
+
+
 AGENT_COLUMNS = (
     ("ATE [cm]", lambda m: _cm(m.get("ate_rmse_m"))),
     ("ATE Sim3 [cm]", lambda m: _cm(m.get("ate_rmse_sim3_m"))),
@@ -74,6 +87,8 @@ AGENT_COLUMNS = (
     ("Sim3 scale", lambda m: f"{m['sim3_scale']:.3f}" if isinstance(m.get("sim3_scale"), float)
      and math.isfinite(m["sim3_scale"]) else None),
     ("IMU scale", lambda m: _imu_scale_cell(m.get("imu_scale"))),
+    # the best any estimator could know the scale to, and how far this run is from it
+    ("scale bound", lambda m: _scale_bound_cell(m.get("scale_bound"))),
 )
 
 
@@ -84,6 +99,7 @@ SLAM_ROWS = (
     ("ATE origin [cm]", lambda m: _cm(m.get("ate_rmse_origin_m"))),
     ("Sim3 scale", lambda m: m.get("sim3_scale")),
     ("IMU scale", lambda m: _imu_scale_cell(m.get("imu_scale"))),
+    ("scale bound", lambda m: _scale_bound_cell(m.get("scale_bound"))),
     *((label, lambda m, k=k: m.get(k)) for label, k in (
         ("PSNR [dB]", "psnr_db"), ("SSIM", "ssim"), ("frames", "frames"), ("keyframes", "keyframes"),
         ("Gaussians", "gaussians"), ("fps", "fps"), ("peak RSS [MiB]", "peak_rss_mib"),

@@ -407,11 +407,59 @@ def _score_overlaps(run_dir: Path, names: list[str], facts: dict) -> dict:
         return {"error": f"{type(exc).__name__}: {exc}"}
 
 
+def _agent_scale_bound(run_dir: Path, name: str, af: dict, m: dict, spec) -> dict | None:
+    """``scale_bound`` of one mission agent (cgsim.eval.scale_observability.run_scale_bound):
+    its ground truth gt/<name>.txt, the world's IMU noise (the mission's agent has
+    ``imu_noise``), the simulated depth model's error parameters (mission ``models``) over the
+    agent's depth calls, and its Sim(3) scale. None for runs that cannot say (no mission.yaml,
+    no ground truth, no Sim(3) scale, a noise-free IMU); a reason on failure."""
+    from cgsim.datasets import read_tum_trajectory
+    from cgsim.eval.scale_observability import run_scale_bound
+    from cgsim.types import ImuNoise
+
+    gt_file = run_dir / "gt" / f"{name}.txt"
+    scale = m.get("sim3_scale")
+    if spec is None or not gt_file.is_file() or not isinstance(scale, float) or not math.isfinite(scale):
+        return None
+    agent = next((a for a in spec.agents if a.name == name), None)
+    if agent is None or not agent.imu_noise:
+        return None
+    try:
+        t, T = read_tum_trajectory(gt_file)
+        nz = ImuNoise()
+        sigma = rho = None
+        if spec.models.depth == "simulated":
+            from cgsim.models.depth import SimulatedDepthParams
+
+            p = SimulatedDepthParams(**{k: v for k, v in dict(spec.models.depth_options).items()
+                                        if k in SimulatedDepthParams.__dataclass_fields__})
+            sigma, rho = float(p.scale_sigma), float(p.scale_correlation)
+        return run_scale_bound(t, T, accel_noise_density=nz.accel_noise_density,
+                               gyro_noise_density=nz.gyro_noise_density, accel_random_walk=nz.accel_random_walk,
+                               depth_sigma=sigma, depth_rho=rho or 0.0, depth_calls=int(af.get("depth_calls") or 0),
+                               sim3_scale=scale, imu_used=spec.models.motion_prior == "imu",
+                               depth_exact=spec.models.depth == "oracle")
+    except Exception as exc:  # scoring must not fail on it
+        return {"error": f"{type(exc).__name__}: {exc}"}
+
+
+def _run_spec(run_dir: Path):
+    """The mission the run folder ran (mission.yaml), or None."""
+    try:
+        from cgsim.mission.spec import load_mission
+
+        f = run_dir / "mission.yaml"
+        return load_mission(f) if f.is_file() else None
+    except Exception:  # an older or edited run: no scale bound, nothing else lost
+        return None
+
+
 def score_run(run_dir: str | Path) -> dict:
     """The full metrics.json dict of a run folder (schema in docs/missions.md)."""
     run_dir = Path(run_dir)
     facts = load_run_facts(run_dir)
     names = list(facts.get("agents", {}))
+    spec = _run_spec(run_dir)
     metrics: dict = {"schema": "cgsim.mission.metrics/1", "mission": facts.get("mission"),
                      "mode": facts.get("mode"), "seed": facts.get("seed"), "scene": facts.get("scene"),
                      "interrupted": bool(facts.get("interrupted", False)), "models": facts.get("models", {}),
@@ -433,6 +481,8 @@ def score_run(run_dir: str | Path) -> dict:
                   "depth_wait_median_s", "depth_wait_max_s"):
             if k in af:
                 m[k] = af[k]
+        if "error" not in m:
+            m["scale_bound"] = _agent_scale_bound(run_dir, n, af, m, spec)
         metrics["agents"][n] = m
     g = score_global(run_dir, names)
     metrics.update(g)

@@ -58,6 +58,11 @@ def test_eval_rescores_a_slam_folder_to_its_metrics(slam_out, capsys):
     _same_scores(m, stored)
     assert m["association"]["pairs"] == stored["frames"] == 8 and m["association"]["max_abs_dt_s"] == 0.0
     assert m["stored"]["ate_rmse_m"] == stored["ate_rmse_m"]
+    # the scale bound carries over; its distance from the run follows the Sim(3) scale scored now
+    sb, sb0 = m["scale_bound"], stored["scale_bound"]
+    assert sb["bound"] == sb0["bound"] > 0 and sb["bound_applies"] == sb0["bound_applies"]
+    assert sb["sigmas"] == pytest.approx(abs(np.log(m["sim3_scale"])) / sb["bound"], rel=1e-9)
+    assert sb["sigmas"] == pytest.approx(sb0["sigmas"], rel=1e-5)
     assert main(["eval", str(slam_out)]) == 0
     out = capsys.readouterr().out
     assert "metrics.json ATE [cm]" in out and f"| SE(3) | {100 * m['ate_rmse_m']:.2f} |" in out, out

@@ -131,11 +131,27 @@ def test_scale_bound_needs_ground_truth_on_every_frame_and_names_failures(datase
 
     from agents.runner import _scale_bound
 
+    from agents.config import SlamConfig
+    from cgsim.models.depth import OracleDepth, SimulatedDepth
+
     seq = load_sequence(dataset)
-    agent = SimpleNamespace(depth_model=None, depth_calls=0)   # a model without an error model
+    imu_cfg, cv_cfg = SlamConfig(), SlamConfig().replace(motion_prior={"kind": "constant_velocity"})
+    agent = SimpleNamespace(depth_model=None, depth_calls=0, cfg=imu_cfg)   # a model without an error model
     sb = _scale_bound(seq, agent, len(seq), 1.02)
     assert sb["depth_std"] is None and sb["fused_along_std"] == sb["imu_along_std"] > 0
-    assert sb["depth_sigmas"] is None
+    assert sb["depth_sigmas"] is None and sb["bound"] == sb["imu_along_std"]
+    # which bound the sigmas are against: depth + VIO with the IMU, depth alone without it, none
+    # with exact depth
+    sim = SimpleNamespace(depth_model=SimulatedDepth(), depth_calls=6, cfg=imu_cfg)
+    both = _scale_bound(seq, sim, len(seq), 1.02)
+    assert both["bound"] == both["fused_along_std"] < both["depth_std"]
+    assert both["sigmas"] == pytest.approx(np.log(1.02) / both["fused_along_std"])
+    sim.cfg = cv_cfg
+    cv = _scale_bound(seq, sim, len(seq), 1.02)
+    assert cv["bound"] == cv["depth_std"] and cv["sigmas"] == pytest.approx(np.log(1.02) / cv["depth_std"])
+    exact = _scale_bound(seq, SimpleNamespace(depth_model=OracleDepth(), depth_calls=6, cfg=imu_cfg), len(seq), 1.02)
+    assert exact["bound"] is None and exact["sigmas"] is None and exact["depth_std"] == 0.0
+    assert "oracle" in exact["bound_applies"]
     assert sb["sim3_scale_error"] == pytest.approx(np.log(1.02))
     seq.gt_valid[3] = False                                    # a frame without ground truth
     assert _scale_bound(seq, agent, len(seq), 1.02) is None
@@ -572,3 +588,17 @@ def test_a_project_folder_moved_with_its_runs_is_still_scored(dataset, tmp_path)
     shutil.move(proj, moved)
     scores = score_slam_output(moved / "runs" / "a")
     assert scores["ate_rmse_m"] == pytest.approx(m["ate_rmse_m"], abs=1e-6)
+
+
+def test_run_slam_keeps_the_configs_models_unless_told(dataset, tmp_path):
+    """depth_model / motion_prior None (the default) keep the config's: a config asking for
+    constant velocity and oracle depth runs with them (it used to run simulated + IMU)."""
+    cfg = SlamConfig.from_dict({"motion_prior": {"kind": "constant_velocity"}, "depth": {"model": "oracle"},
+                                "mapping": {"iterations_per_keyframe": 2}})
+    m = run_slam(dataset, tmp_path / "cfg", cfg, progress=False, max_frames=4, record=False)
+    assert m["motion_prior"] == "constant_velocity" and m["depth_model"] == "oracle"
+    saved = SlamConfig.from_yaml(tmp_path / "cfg" / "config.yaml")
+    assert saved.motion_prior.kind == "constant_velocity" and saved.depth.model == "oracle"
+    m = run_slam(dataset, tmp_path / "arg", cfg, depth_model="simulated", motion_prior="imu", progress=False,
+                 max_frames=4, record=False)
+    assert m["motion_prior"] == "imu" and m["depth_model"] == "simulated"

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import csv
-import math
 import importlib.util
+import math
 
+import numpy as np
 import pytest
 
 from cgsim.mission import load_mission
@@ -145,3 +146,59 @@ def test_agent_table_shows_both_scales_and_says_why_one_is_missing():
     assert rows["d"][j] == "n/a"  # unobservable: the check's NaN
     # the compare table keeps its six per-agent rows (ATE ... SSIM), not the scale strings
     assert "IMU scale" not in compare_table({"r1": m, "r2": m}) and len(AGENT_COLUMNS) >= 8
+
+
+def test_agent_table_shows_the_scale_bound():
+    from cgsim.mission.report import compare_table, metrics_table
+
+    m = {"agents": {"a": {"scale_bound": {"fused_along_std": 0.0057, "sigmas": 2.78}},
+                    "b": {"scale_bound": {"error": "ValueError: t must strictly increase"}},
+                    "c": {"scale_bound": None},
+                    "d": {"scale_bound": {"fused_along_std": 0.0057, "sigmas": math.nan}}}}
+    lines = metrics_table(m).splitlines()
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]}
+    k = header.index("scale bound")
+    assert rows["a"][k] == "0.57 %, 2.8σ" and rows["b"][k] == "error" and rows["c"][k] == "-"
+    assert rows["d"][k] == "0.57 %"
+    assert "scale bound" not in compare_table({"r1": m, "r2": m})
+
+
+def test_mission_scale_bound_from_the_run_folder(tmp_path):
+    """score_run's per-agent scale_bound: the agent's ground truth, the world's IMU noise and the
+    simulated depth model's errors over its depth calls (run_scale_bound on the same inputs);
+    None without mission.yaml or with a noise-free IMU, a reason for a damaged ground truth."""
+    from cgsim.datasets import write_tum_trajectory
+    from cgsim.eval.scale_observability import run_scale_bound
+    from cgsim.mission.rescore import _agent_scale_bound, _run_spec
+    from cgsim.mission.spec import load_mission
+    from cgsim.models.depth import SimulatedDepthParams
+    from cgsim.types import ImuNoise
+
+    t = np.arange(40) * 0.1
+    s = np.clip(t - 0.8, 0.0, 1.5)
+    T = np.tile(np.eye(4), (len(t), 1, 1))
+    T[:, 0, 3] = 0.5 * s ** 2 + 1.5 * np.clip(t - 2.3, 0.0, None)
+    T[:, 2, 3] = 1.5 + 0.015 * np.sin(2 * np.pi * 1.8 * t)
+    (tmp_path / "gt").mkdir()
+    write_tum_trajectory(tmp_path / "gt" / "agent_0.txt", t, T)
+    assert _run_spec(tmp_path) is None                                   # no mission.yaml: no bound
+    (tmp_path / "mission.yaml").write_text(
+        "name: x\nscene: apartment\nagents:\n  - {name: agent_0, profile: room-tour}\n"
+        "  - {name: agent_1, profile: room-tour, imu_noise: false}\n"
+        "models: {depth: simulated, depth_options: {scale_sigma: 0.03}}\n")
+    spec = _run_spec(tmp_path)
+    assert spec is not None and spec.agents[0].name == "agent_0"
+    sb = _agent_scale_bound(tmp_path, "agent_0", {"depth_calls": 20}, {"sim3_scale": 1.01}, spec)
+    nz = ImuNoise()
+    ref = run_scale_bound(t, T, accel_noise_density=nz.accel_noise_density, gyro_noise_density=nz.gyro_noise_density,
+                          accel_random_walk=nz.accel_random_walk, depth_sigma=0.03,
+                          depth_rho=SimulatedDepthParams().scale_correlation, depth_calls=20, sim3_scale=1.01)
+    assert sb.keys() == ref.keys() and sb["depth_calls"] == 20 and 0 < sb["fused_along_std"] < sb["depth_std"]
+    for k, v in ref.items():                     # the file holds the poses to 1e-9 m
+        assert sb[k] == (pytest.approx(v, rel=1e-6) if isinstance(v, float) else v), k
+    assert _agent_scale_bound(tmp_path, "agent_1", {"depth_calls": 20}, {"sim3_scale": 1.01}, spec) is None
+    assert _agent_scale_bound(tmp_path, "agent_0", {}, {"sim3_scale": float("nan")}, spec) is None
+    (tmp_path / "gt" / "agent_0.txt").write_text("0.0 0 0 0 0 0 0 1\n0.0 1 0 0 0 0 0 1\n")  # repeated stamp
+    assert "error" in _agent_scale_bound(tmp_path, "agent_0", {}, {"sim3_scale": 1.01}, spec)
+    assert load_mission(tmp_path / "mission.yaml").models.depth_options == {"scale_sigma": 0.03}
