@@ -4,10 +4,10 @@
 
 Families (``ABLATIONS``; extend with :func:`register_ablation`):
 
-- ``imu``: IMU pre-integration vs constant-velocity motion prior (paper Table 5 style; with the
-  default tracker the constant-velocity prediction keeps its own pose term,
-  ``tracking.gn_motion_prior_sigma_*``, which the paper's ablation has not: put
-  agents/configs/paper.yaml's values under the mission's ``slam:`` for the paper's setting).
+- ``imu``: IMU pre-integration vs constant-velocity motion prior (paper Table 5 style), twice:
+  with the constant-velocity prediction's own pose term (``tracking.gn_motion_prior_sigma_*``,
+  the default, which data without a gyroscope needs) and without it, as in the paper's ablation
+  (the prediction only starts the alignment).
 - ``dynamic-kf``: dynamic keyframing on vs off.
 - ``packet-loss``: 0 / 10 / 30 / 50 % i.i.d. loss on every link.
 - ``depth-model``: simulated (noisy, labelled) vs oracle (ground-truth) depth.
@@ -62,9 +62,21 @@ def _models(spec, **kw):
     return spec.with_(models=replace(spec.models, **kw))
 
 
+def _with_slam(spec, section: str, **fields):
+    """``spec`` with SlamConfig overrides ``slam.<section>.<field>`` added on top of its own."""
+    slam = {k: dict(v) if isinstance(v, dict) else v for k, v in (spec.slam or {}).items()}
+    slam[section] = {**slam.get(section, {}), **fields}
+    return spec.with_(slam=slam)
+
+
 def _imu(spec):
+    cv = _models(spec, motion_prior="constant_velocity")
     return [("IMU pre-integration", _models(spec, motion_prior="imu")),
-            ("constant velocity", _models(spec, motion_prior="constant_velocity"))]
+            ("constant velocity", cv),
+            # the paper's ablation: the constant-velocity prediction only starts the alignment (no
+            # pose term for it, tracking.gn_motion_prior_sigma_* = 0)
+            ("constant velocity, no pose term (the paper's)",
+             _with_slam(cv, "tracking", gn_motion_prior_sigma_translation_m=0.0, gn_motion_prior_sigma_rotation_rad=0.0))]
 
 
 def _dynamic_kf(spec):

@@ -19,6 +19,10 @@ def test_ablation_families_and_variants():
     assert {"imu", "dynamic-kf", "packet-loss", "depth-model", "realism"} <= set(ABLATIONS)
     v = dict(variants(spec, "imu"))
     assert v["constant velocity"].slam_config().motion_prior.kind == "constant_velocity"
+    paper = v["constant velocity, no pose term (the paper's)"].slam_config()
+    assert paper.motion_prior.kind == "constant_velocity" and paper.tracking.gn_motion_prior_sigma_translation_m == 0.0
+    assert v["constant velocity"].slam_config().tracking.gn_motion_prior_sigma_translation_m > 0
+    assert v["IMU pre-integration"].slam_config().tracking.gn_motion_prior_sigma_rotation_rad > 0  # untouched
     loss = variants(spec, "packet-loss")
     assert [lbl for lbl, _ in loss] == ["loss 0%", "loss 10%", "loss 30%", "loss 50%"]
     for (_, s), p in zip(loss, (0.0, 0.1, 0.3, 0.5)):
