@@ -109,22 +109,18 @@ def _scale_bound(seq, agent: SlamAgent, n: int, sim3_scale: float) -> dict | Non
     the ATE one per cent of scale costs, and how many sigmas the run's Sim(3) scale is off
     (cgsim.eval.scale_observability.run_scale_bound). None without ground truth on every
     frame, or without a gyroscope or a known IMU noise; errors become a reason."""
-    from cgsim.eval.scale_observability import run_scale_bound
+    from cgsim.eval.scale_observability import depth_error_of, run_scale_bound
 
     valid = np.asarray(seq.gt_valid[:n], dtype=bool)
     if n < 3 or not valid.all() or seq.imu.gyro is None or not getattr(seq, "imu_noise_known", True):
         return None
     try:
         nz = seq.imu_noise
-        params = getattr(agent.depth_model, "params", None)
-        sigma = float(params.scale_sigma) if params is not None and hasattr(params, "scale_sigma") else None
-        rho = float(params.scale_correlation) if sigma is not None else 0.0
         return run_scale_bound(np.asarray(seq.timestamps[:n], dtype=np.float64), np.asarray(seq.gt_poses[:n]),
                                accel_noise_density=nz.accel_noise_density, gyro_noise_density=nz.gyro_noise_density,
-                               accel_random_walk=nz.accel_random_walk, depth_sigma=sigma, depth_rho=rho,
+                               accel_random_walk=nz.accel_random_walk, **depth_error_of(agent.depth_model),
                                depth_calls=int(getattr(agent, "depth_calls", 0) or 0), sim3_scale=sim3_scale,
-                               imu_used=agent.cfg.motion_prior.kind == "imu",
-                               depth_exact=getattr(agent.depth_model, "name", None) == "oracle")
+                               imu_used=agent.cfg.motion_prior.kind == "imu")
     except Exception as e:  # never lose the run's metrics
         return {"error": f"{type(e).__name__}: {e}"}
 

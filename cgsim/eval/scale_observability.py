@@ -49,7 +49,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 __all__ = ["ScaleBound", "depth_scale_std", "gravity_aligned_axes", "imu_scale_crlb", "scale_error_ate",
-           "ate_per_scale_error", "run_scale_bound"]
+           "ate_per_scale_error", "run_scale_bound", "depth_error_of", "scale_bound_distance"]
 
 GRAVITY = 9.81
 MIN_FRAME_INTERVAL_S = 1e-3
@@ -308,24 +308,48 @@ def run_scale_bound(t: np.ndarray, T_ref: np.ndarray, *, accel_noise_density: fl
         return imu_std if depth is None else float(1.0 / np.sqrt(1.0 / depth ** 2 + 1.0 / imu_std ** 2))
 
     if depth_exact:
-        depth = 0.0
-    fused = 0.0 if depth_exact else fuse(vio.along)
-    if depth_exact:
+        depth = fused = fused_gyro = 0.0
         bound, applies = None, "none: exact depth (oracle) gives the scale exactly; any error is the estimator's"
-    elif not imu_used:
-        bound, applies = depth, "depth alone: the run did not use its IMU"
-    elif depth is None:
-        bound, applies = vio.along, "the VIO bound alone: the depth model's error is not known"
     else:
-        bound, applies = fused, "depth and the VIO bound fused"
-    err = abs(float(np.log(sim3_scale))) if np.isfinite(sim3_scale) and sim3_scale > 0 else float("nan")
-    return {"depth_std": depth, "depth_calls": calls, "imu_along_std": vio.along,
-            "imu_along_std_gyro_tilt": gyro.along, "imu_vertical_std": gyro.vertical,
-            "fused_along_std": fused, "fused_along_std_gyro_tilt": 0.0 if depth_exact else fuse(gyro.along),
-            "ate_per_1pct_scale_m": ate_per_scale_error(T_ref) * 0.01,
-            "sim3_scale_error": err, "bound": bound, "bound_applies": applies,
-            "sigmas": err / bound if bound else None,
-            "depth_sigmas": err / depth if depth else None,
-            "note": "bounds (docs/metrics.md, 'Scale observability'): imu_along_std for a VIO whose "
-                    "tracked rotation is good to 0.1 deg per frame, *_gyro_tilt with the tilt from the gyro "
-                    "alone; vision 3 mm; depth_std only for the simulated depth model"}
+        fused, fused_gyro = fuse(vio.along), fuse(gyro.along)
+        if not imu_used:
+            bound, applies = depth, "depth alone: the run did not use its IMU"
+        elif depth is None:
+            bound, applies = vio.along, "the VIO bound alone: the depth model's error is not known"
+        else:
+            bound, applies = fused, "depth and the VIO bound fused"
+    sb = {"depth_std": depth, "depth_calls": calls, "imu_along_std": vio.along,
+          "imu_along_std_gyro_tilt": gyro.along, "imu_vertical_std": gyro.vertical,
+          "fused_along_std": fused, "fused_along_std_gyro_tilt": fused_gyro,
+          "ate_per_1pct_scale_m": ate_per_scale_error(T_ref) * 0.01, "bound": bound, "bound_applies": applies,
+          "note": "bounds (docs/metrics.md, 'Scale observability'): imu_along_std for a VIO whose "
+                  "tracked rotation is good to 0.1 deg per frame, *_gyro_tilt with the tilt from the gyro "
+                  "alone; vision 3 mm; depth_std only for the simulated depth model"}
+    return scale_bound_distance(sb, sim3_scale)
+
+
+def scale_bound_distance(sb: dict, sim3_scale: float | None) -> dict:
+    """``sb`` (a :func:`run_scale_bound` entry) with the run's distance from it for this Sim(3)
+    scale: ``sim3_scale_error`` = |log scale|, ``sigmas`` against ``bound`` and ``depth_sigmas``
+    against ``depth_std`` (None where either is missing). The bound belongs to the ground truth
+    and the sensors; the distance to whichever scoring of the trajectory is current
+    (``cgsim eval OUT --dataset`` rescores it)."""
+    ok = isinstance(sim3_scale, (int, float)) and np.isfinite(sim3_scale) and sim3_scale > 0
+    err = abs(float(np.log(sim3_scale))) if ok else None
+
+    def over(b) -> float | None:
+        return err / b if err is not None and isinstance(b, (int, float)) and b > 0 else None
+
+    return {**sb, "sim3_scale_error": err, "sigmas": over(sb.get("bound")), "depth_sigmas": over(sb.get("depth_std"))}
+
+
+def depth_error_of(model) -> dict:
+    """What :func:`run_scale_bound` needs to know of a depth model: ``depth_sigma`` /
+    ``depth_rho``, the per-call log-scale error of a model that has one (the ``simulated`` model's
+    ``params.scale_sigma`` / ``scale_correlation``; None otherwise), and ``depth_exact`` for the
+    ``oracle``."""
+    params = getattr(model, "params", None)
+    sigma = getattr(params, "scale_sigma", None)
+    return {"depth_sigma": None if sigma is None else float(sigma),
+            "depth_rho": float(getattr(params, "scale_correlation", 0.0)) if sigma is not None else 0.0,
+            "depth_exact": getattr(model, "name", None) == "oracle"}

@@ -166,11 +166,8 @@ def score_slam_output(folder: str | Path, dataset: str | Path | None = None, **k
                      for k, v in ((k, m.get(k)) for k in STORED_KEYS)}
     sb = m.get("scale_bound")
     if isinstance(sb, dict) and "error" not in sb:
-        # the bound is the ground truth's and the sensors', so it stands; the run's distance from
-        # it follows the Sim(3) scale scored now (another --dataset moves it)
-        s = out.get("sim3_scale")
-        err = abs(math.log(s)) if isinstance(s, (int, float)) and math.isfinite(s) and s > 0 else None
-        b = sb.get("bound")
-        out["scale_bound"] = {**sb, "sim3_scale_error": err,
-                              "sigmas": err / b if err is not None and isinstance(b, (int, float)) and b > 0 else None}
+        from cgsim.eval.scale_observability import scale_bound_distance
+
+        # the bound stands; the run's distance from it follows the Sim(3) scale scored now
+        out["scale_bound"] = scale_bound_distance(sb, out.get("sim3_scale"))
     return out

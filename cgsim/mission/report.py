@@ -63,7 +63,7 @@ def _scale_bound_cell(r) -> str | None:
         return None
     if "error" in r:
         return "error"
-    b, k = r.get("bound", r.get("fused_along_std")), r.get("sigmas")
+    b, k = r.get("bound"), r.get("sigmas")
     if not isinstance(b, (int, float)) or not math.isfinite(b) or b <= 0:
         return "n/a"
     return f"{100 * b:.2f} %, {k:.1f}σ" if isinstance(k, (int, float)) and math.isfinite(k) else f"{100 * b:.2f} %"

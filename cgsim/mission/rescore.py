@@ -414,7 +414,8 @@ def _agent_scale_bound(run_dir: Path, name: str, af: dict, m: dict, spec) -> dic
     agent's depth calls, and its Sim(3) scale. None for runs that cannot say (no mission.yaml,
     no ground truth, no Sim(3) scale, a noise-free IMU); a reason on failure."""
     from cgsim.datasets import read_tum_trajectory
-    from cgsim.eval.scale_observability import run_scale_bound
+    from cgsim.eval.scale_observability import depth_error_of, run_scale_bound
+    from cgsim.models.depth import get_depth_model
     from cgsim.types import ImuNoise
 
     gt_file = run_dir / "gt" / f"{name}.txt"
@@ -427,18 +428,14 @@ def _agent_scale_bound(run_dir: Path, name: str, af: dict, m: dict, spec) -> dic
     try:
         t, T = read_tum_trajectory(gt_file)
         nz = ImuNoise()
-        sigma = rho = None
-        if spec.models.depth == "simulated":
-            from cgsim.models.depth import SimulatedDepthParams
-
-            p = SimulatedDepthParams(**{k: v for k, v in dict(spec.models.depth_options).items()
-                                        if k in SimulatedDepthParams.__dataclass_fields__})
-            sigma, rho = float(p.scale_sigma), float(p.scale_correlation)
+        # the mission's own depth model, built as its agents built it (only the two models that are
+        # cheap to build and have a known error: a neural one's is not known)
+        model = (get_depth_model(spec.models.depth, **dict(spec.models.depth_options))
+                 if spec.models.depth in ("simulated", "oracle") else None)
         return run_scale_bound(t, T, accel_noise_density=nz.accel_noise_density,
                                gyro_noise_density=nz.gyro_noise_density, accel_random_walk=nz.accel_random_walk,
-                               depth_sigma=sigma, depth_rho=rho or 0.0, depth_calls=int(af.get("depth_calls") or 0),
-                               sim3_scale=scale, imu_used=spec.models.motion_prior == "imu",
-                               depth_exact=spec.models.depth == "oracle")
+                               **depth_error_of(model), depth_calls=int(af.get("depth_calls") or 0),
+                               sim3_scale=scale, imu_used=spec.models.motion_prior == "imu")
     except Exception as exc:  # scoring must not fail on it
         return {"error": f"{type(exc).__name__}: {exc}"}
 

@@ -155,10 +155,10 @@ def test_agent_table_shows_both_scales_and_says_why_one_is_missing():
 def test_agent_table_shows_the_scale_bound():
     from cgsim.mission.report import compare_table, metrics_table
 
-    m = {"agents": {"a": {"scale_bound": {"fused_along_std": 0.0057, "sigmas": 2.78}},
+    m = {"agents": {"a": {"scale_bound": {"bound": 0.0057, "sigmas": 2.78}},
                     "b": {"scale_bound": {"error": "ValueError: t must strictly increase"}},
                     "c": {"scale_bound": None},
-                    "d": {"scale_bound": {"fused_along_std": 0.0057, "sigmas": math.nan}}}}
+                    "d": {"scale_bound": {"bound": 0.0057, "sigmas": math.nan}}}}
     lines = metrics_table(m).splitlines()
     header = [c.strip() for c in lines[0].strip("|").split("|")]
     rows = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in lines[2:]}
